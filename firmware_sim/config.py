@@ -1,0 +1,225 @@
+"""Emulator configuration: one TOML file, defaults shipped beside this module.
+
+`load_config()` returns the defaults; `load_config(path)` overrides any subset of them. Every
+key is checked: unknown keys and bad values are refused with a `ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+DEFAULT_CONFIG_TEXT = resources.files(__package__).joinpath("default_config.toml").read_text()
+
+SAMPLE_RATE_RANGE = (10e3, 200e3)
+CLOCKS = ("realtime", "freerun")
+
+
+class ConfigError(ValueError):
+    """A configuration key is unknown or has a bad value; the message names the key."""
+
+
+def _positive(v: float) -> bool:
+    return v > 0
+
+
+def _non_negative(v: float) -> bool:
+    return v >= 0
+
+
+def _fraction(v: float) -> bool:
+    return 0 <= v < 1
+
+
+def _poisson(v: float) -> bool:
+    return -1 < v <= 0.5
+
+
+def _any(v: float) -> bool:
+    return True
+
+
+# key -> (kind, check, what the check demands). kind: float, int, str, floats (list of float).
+_Rule = tuple[str, Callable[[Any], bool], str]
+SCHEMA: dict[str, _Rule] = {
+    "daq.sample_rate": ("float", lambda v: SAMPLE_RATE_RANGE[0] <= v <= SAMPLE_RATE_RANGE[1],
+                        "between 10e3 and 200e3 S/s"),
+    "daq.ao_range": ("float", _positive, "> 0 V"),
+    "daq.ai_range": ("float", _positive, "> 0 V"),
+    "daq.bits": ("int", lambda v: 8 <= v <= 24, "between 8 and 24"),
+    "daq.latency_samples": ("int", lambda v: 1 <= v <= 64, "between 1 and 64 samples"),
+    "piezo.gain_nm_per_volt": ("float", _positive, "> 0 nm/V"),
+    "piezo.resonance_hz": ("float", _positive, "> 0 Hz"),
+    "piezo.damping_ratio": ("float", lambda v: 0 < v < 1, "between 0 and 1"),
+    "piezo.higher_modes_hz": ("floats", lambda v: all(x > 0 for x in v), "> 0 Hz each"),
+    "piezo.higher_modes_damping": ("floats", lambda v: all(0 < x < 1 for x in v),
+                                   "between 0 and 1 each"),
+    "piezo.higher_modes_weight": ("floats", lambda v: all(0 <= x for x in v) and sum(v) < 1,
+                                  ">= 0 each and summing to < 1"),
+    "piezo.hysteresis_width": ("float", lambda v: 0 <= v <= 0.3, "between 0 and 0.3"),
+    "piezo.hysteresis_operators": ("int", lambda v: 1 <= v <= 64, "between 1 and 64"),
+    "piezo.creep_fraction": ("float", _fraction, "between 0 and 1"),
+    "piezo.creep_tau": ("float", _positive, "> 0 s"),
+    "cantilever.spring_constant": ("float", _positive, "> 0 N/m"),
+    "cantilever.invols_nm_per_volt": ("float", _positive, "> 0 nm/V"),
+    "cantilever.tip_radius": ("float", _positive, "> 0 m"),
+    "cantilever.free_resonance_hz": ("float", _positive, "> 0 Hz"),
+    "cantilever.quality_factor": ("float", lambda v: v > 0.5, "> 0.5"),
+    "cantilever.temperature": ("float", _non_negative, ">= 0 K"),
+    "samples.pdms.J0": ("float", _positive, "> 0 1/Pa"),
+    "samples.pdms.Ji": ("floats", lambda v: len(v) > 0, "a non-empty list (1/Pa)"),
+    "samples.pdms.tau_i": ("floats", lambda v: len(v) > 0 and all(x > 0 for x in v),
+                           "a non-empty list of retardation times > 0 s"),
+    "samples.pdms.poisson": ("float", _poisson, "between -1 and 0.5"),
+    "samples.pdms.surface_height": ("float", _any, "a height in m"),
+    "samples.sapphire.youngs_modulus": ("float", _positive, "> 0 Pa"),
+    "samples.sapphire.poisson": ("float", _poisson, "between -1 and 0.5"),
+    "samples.sapphire.surface_height": ("float", _any, "a height in m"),
+    "stage.move_time": ("float", _non_negative, ">= 0 s"),
+    "stage.z_speed": ("float", _positive, "> 0 m/s"),
+    "stage.z_start": ("float", _any, "a position in m"),
+    "noise.deflection_rms": ("float", _non_negative, ">= 0 m"),
+    "noise.drift_rate_rms": ("float", _non_negative, ">= 0 m/sqrt(s)"),
+    "noise.seed": ("int", lambda v: 0 <= v < 2**63, "between 0 and 2**63 - 1"),
+    "engine.block_size": ("int", lambda v: 16 <= v <= 65536, "between 16 and 65536 samples"),
+    "engine.clock": ("str", lambda v: v in CLOCKS, "'realtime' or 'freerun'"),
+    "engine.max_lead_blocks": ("int", lambda v: 1 <= v <= 1000, "between 1 and 1000"),
+}
+
+
+class Config(Mapping[str, Any]):
+    """Validated emulator configuration, read with dotted keys: ``cfg["piezo.resonance_hz"]``."""
+
+    def __init__(self, values: Mapping[str, Any]):
+        self._values = dict(values)
+
+    def __getitem__(self, key: str) -> Any:
+        return self._values[key]
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def replace(self, **dotted: Any) -> Config:
+        """A copy with some keys changed, e.g. ``cfg.replace(**{"noise.seed": 3})``; checked."""
+        merged = dict(self._values)
+        for key, value in dotted.items():
+            if key not in SCHEMA:
+                raise ConfigError(f"unknown config key '{key}'")
+            merged[key] = _checked(key, value)
+        _check_cross(merged)
+        return Config(merged)
+
+    def to_toml(self) -> str:
+        """The configuration as TOML text, grouped by table."""
+        tables: dict[str, list[str]] = {}
+        for key in SCHEMA:
+            table, _, leaf = key.rpartition(".")
+            tables.setdefault(table, []).append(f"{leaf} = {_toml_value(self._values[key])}")
+        return "\n\n".join(f"[{t}]\n" + "\n".join(lines) for t, lines in tables.items()) + "\n"
+
+    def __repr__(self) -> str:
+        return f"Config({len(self)} keys, seed={self._values['noise.seed']})"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for name, value in table.items():
+        key = f"{prefix}{name}"
+        if isinstance(value, Mapping):
+            flat.update(_flatten(value, key + "."))
+        else:
+            flat[key] = value
+    return flat
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _checked(key: str, value: Any) -> Any:
+    kind, check, demand = SCHEMA[key]
+    bad = ConfigError(f"config key '{key}' = {value!r}: must be {demand}")
+    if kind == "float":
+        if not _is_number(value):
+            raise bad
+        value = float(value)
+    elif kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+    elif kind == "str":
+        if not isinstance(value, str):
+            raise bad
+    elif kind == "floats":
+        if not isinstance(value, list | tuple) or not all(_is_number(x) for x in value):
+            raise bad
+        value = [float(x) for x in value]
+    if not check(value):
+        raise bad
+    return value
+
+
+def _check_cross(values: Mapping[str, Any]) -> None:
+    """Checks between keys: list lengths that must agree."""
+    ji, tau = values["samples.pdms.Ji"], values["samples.pdms.tau_i"]
+    if len(ji) != len(tau):
+        raise ConfigError(
+            f"config keys 'samples.pdms.Ji' ({len(ji)} terms) and 'samples.pdms.tau_i' "
+            f"({len(tau)} terms) must have equal length"
+        )
+    if values["samples.pdms.J0"] + sum(ji) <= 0:
+        raise ConfigError("config key 'samples.pdms.Ji': J(0) = J0 + sum(Ji) must be > 0")
+    modes = [values[f"piezo.higher_modes_{k}"] for k in ("hz", "damping", "weight")]
+    if len({len(m) for m in modes}) != 1:
+        raise ConfigError(
+            "config keys 'piezo.higher_modes_hz', 'piezo.higher_modes_damping' and "
+            "'piezo.higher_modes_weight' must have equal length"
+        )
+    nyquist = values["daq.sample_rate"] / 2
+    for key in ("piezo.resonance_hz", "piezo.higher_modes_hz", "cantilever.free_resonance_hz"):
+        freqs = values[key] if isinstance(values[key], list) else [values[key]]
+        if any(f >= nyquist for f in freqs):
+            raise ConfigError(f"config key '{key}': must lie below Nyquist ({nyquist:g} Hz)")
+
+
+def parse_config(overrides: Mapping[str, Any] | None = None) -> Config:
+    """Defaults merged with a (nested, TOML-shaped) table of overrides, all checked."""
+    values = _flatten(tomllib.loads(DEFAULT_CONFIG_TEXT))
+    merged = copy.deepcopy(values)
+    for key, value in _flatten(overrides or {}).items():
+        if key not in SCHEMA:
+            raise ConfigError(f"unknown config key '{key}'")
+        merged[key] = value
+    checked = {key: _checked(key, merged[key]) for key in SCHEMA}
+    _check_cross(checked)
+    return Config(checked)
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """The default configuration, or the defaults overridden by the TOML file at `path`."""
+    if path is None:
+        return parse_config()
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from exc
+    try:
+        overrides = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+    return parse_config(overrides)

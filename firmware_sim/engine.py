@@ -1,0 +1,193 @@
+"""The target's fixed-rate block loop: clocks, task execution time (TET), stage motions.
+
+The plant is stepped only while a task runs (a finite run, a stream, a stage motion), the way
+an xPC target application runs for its stop time and stops. Time is the sample counter;
+the clock only decides *when* a block is computed, never *what* it contains, so freerun and
+realtime give the same samples.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_sim.config import Config
+from firmware_sim.plant import Plant
+from firmware_sim.plant.model import PlantOutput, concat_outputs
+
+
+@dataclass
+class TimingStats:
+    """Task execution time per block (s) and overruns, like an xPC target's TET report."""
+
+    blocks: int = 0
+    tet_min: float = float("inf")
+    tet_max: float = 0.0
+    tet_sum: float = 0.0
+    overruns: int = 0
+    block_period: float = 0.0  # s of sample time per block
+
+    @property
+    def tet_mean(self) -> float:
+        return self.tet_sum / self.blocks if self.blocks else 0.0
+
+    def add(self, tet: float, overrun: bool) -> None:
+        self.blocks += 1
+        self.tet_min = min(self.tet_min, tet)
+        self.tet_max = max(self.tet_max, tet)
+        self.tet_sum += tet
+        self.overruns += int(overrun)
+
+    def as_dict(self) -> dict[str, float]:
+        return {"blocks": self.blocks, "tet_min": self.tet_min if self.blocks else 0.0,
+                "tet_mean": self.tet_mean, "tet_max": self.tet_max, "overruns": self.overruns,
+                "block_period": self.block_period}
+
+
+class FreerunClock:
+    """Computes blocks as fast as it can; never overruns."""
+
+    name = "freerun"
+
+    def start(self) -> None:
+        pass
+
+    def before_block(self, k: int) -> None:
+        pass
+
+    def overrun(self, k: int) -> bool:
+        return False
+
+
+@dataclass
+class RealtimeClock:
+    """Paces blocks to the wall clock with a bounded lead.
+
+    Block k plays during [k, k+1) block periods after start. It may be computed at most
+    `max_lead_blocks` periods early (the target's output FIFO) and is an overrun if its
+    computation ends after its own period has ended.
+    """
+
+    block_period: float
+    max_lead_blocks: int
+    name: str = "realtime"
+    _t0: float = field(default=0.0, init=False)
+
+    def start(self) -> None:
+        self._t0 = time.perf_counter()
+
+    def before_block(self, k: int) -> None:
+        earliest = self._t0 + (k - self.max_lead_blocks) * self.block_period
+        delay = earliest - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+
+    def overrun(self, k: int) -> bool:
+        return time.perf_counter() > self._t0 + (k + 1) * self.block_period
+
+
+def make_clock(name: str, config: Config) -> FreerunClock | RealtimeClock:
+    if name == "freerun":
+        return FreerunClock()
+    if name == "realtime":
+        period = config["engine.block_size"] / config["daq.sample_rate"]
+        return RealtimeClock(period, config["engine.max_lead_blocks"])
+    raise ValueError(f"unknown clock {name!r}: expected 'realtime' or 'freerun'")
+
+
+BlockCallback = Callable[[int, PlantOutput], None]
+
+
+class Engine:
+    """Owns the plant and steps it in fixed blocks under a clock.
+
+    Every task records its timing in `timing` (reset per task) and `timing_total`.
+    `on_block(first_sample_index, output)` is called after each block, e.g. to stream.
+    """
+
+    def __init__(self, config: Config, clock: str | None = None, seed: int | None = None):
+        self.config = config
+        self.clock_name = clock or config["engine.clock"]
+        self.block_size = config["engine.block_size"]
+        self.sample_rate = config["daq.sample_rate"]
+        self.plant = Plant(config, seed=seed)
+        self.hold_volts = 0.0  # the DAC holds the last AO value between tasks
+        self.timing = TimingStats(block_period=self.block_size / self.sample_rate)
+        self.timing_total = TimingStats(block_period=self.timing.block_period)
+
+    @property
+    def sample_counter(self) -> int:
+        return self.plant.samples
+
+    def _blocks(self, n: int, make_ao: Callable[[int, int], np.ndarray], *,
+                on_block: BlockCallback | None = None,
+                should_stop: Callable[[], bool] | None = None,
+                **stage) -> tuple[PlantOutput, bool]:
+        """Step n samples in blocks; returns the joined output and whether a stop came first."""
+        clock = make_clock(self.clock_name, self.config)
+        self.timing = TimingStats(block_period=self.timing.block_period)
+        parts: list[PlantOutput] = []
+        stopped = False
+        clock.start()
+        for k, i0 in enumerate(range(0, n, self.block_size)):
+            if should_stop is not None and should_stop():
+                stopped = True
+                break
+            i1 = min(i0 + self.block_size, n)
+            clock.before_block(k)
+            t = time.perf_counter()
+            first = self.plant.samples
+            out = self.plant.run(make_ao(i0, i1), **stage)
+            tet = time.perf_counter() - t
+            over = clock.overrun(k)
+            self.timing.add(tet, over)
+            self.timing_total.add(tet, over)
+            parts.append(out)
+            if on_block is not None:
+                on_block(first, out)
+            if out.stage_stop >= 0 and stage:
+                stage = {}
+                break
+        joined = concat_outputs(parts) if parts else concat_outputs([self.plant.run(np.empty(0))])
+        return joined, stopped
+
+    def run_finite(self, ao: np.ndarray, *, on_block: BlockCallback | None = None,
+                   should_stop: Callable[[], bool] | None = None) -> PlantOutput:
+        """Play AO volts `ao` sample by sample and capture every AI sample."""
+        ao = np.asarray(ao, dtype=np.float64)
+        out, _ = self._blocks(len(ao), lambda i0, i1: ao[i0:i1], on_block=on_block,
+                              should_stop=should_stop)
+        if len(out.ai_codes):
+            self.hold_volts = float(ao[len(out.ai_codes) - 1])
+        return out
+
+    def hold(self, n: int, **stage) -> PlantOutput:
+        """Step n samples with AO held at its last value (stage may move meanwhile)."""
+        out, _ = self._blocks(n, lambda i0, i1: np.full(i1 - i0, self.hold_volts), **stage)
+        return out
+
+    def move_stage_z(self, target: float, *, stop_deflection: float = np.inf,
+                     timeout: float = 60.0) -> PlantOutput:
+        """Drive the coarse z motor to `target` (m) at the configured speed.
+
+        Moving up, the motor stops early once the measured deflection reaches
+        `stop_deflection` (m). Gives up after `timeout` seconds of sample time.
+        """
+        speed = self.config["stage.z_speed"]
+        velocity = speed if target > self.plant.stage_z else -speed
+        distance = abs(target - self.plant.stage_z)
+        n = min(int(np.ceil(distance / speed * self.sample_rate)) + 1,
+                int(timeout * self.sample_rate))
+        return self.hold(n, stage_velocity=velocity, stage_target=target,
+                         stop_deflection=stop_deflection)
+
+    def move_to_site(self, site: str) -> PlantOutput:
+        """Lateral move to another site; takes `stage.move_time`. Retract before calling."""
+        if self.plant.in_contact:
+            raise RuntimeError("retract before moving to another site")
+        out = self.hold(int(round(self.config["stage.move_time"] * self.sample_rate)))
+        self.plant.set_site(site)
+        return out

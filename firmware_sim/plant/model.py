@@ -1,0 +1,125 @@
+"""The plant as an object: coefficients, state and one seeded noise generator.
+
+`Plant.run()` advances it over any number of samples; the result does not depend on how the
+samples are split into calls, so the engine's block size and clock never change a capture.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.config import Config
+from firmware_sim.plant import kernel as K
+from firmware_sim.plant.params import SITES, PlantParams, plant_params
+
+NOISE_CHANNELS = 4  # sensor, thermal (2), drift
+
+
+@dataclass
+class PlantOutput:
+    """Per-sample outputs of a run. AI in converter codes; the rest are the plant's truth (SI)."""
+
+    ai_codes: np.ndarray  # int16
+    z_piezo: np.ndarray  # m, piezo displacement
+    force: np.ndarray  # N, tip-sample force
+    indentation: np.ndarray  # m
+    deflection: np.ndarray  # m, true cantilever deflection (before sensor noise)
+    ao_clipped: int
+    ai_clipped: int
+    stage_stop: int  # sample index where the stage motor stopped, -1 if it did not
+    contact_samples: int
+
+
+class Plant:
+    """SPM plant (DAQ, piezo, cantilever, contact, sensor, stage) stepping sample by sample."""
+
+    def __init__(self, config: Config, site: str = "pdms", seed: int | None = None,
+                 stage_z: float | None = None):
+        self.config = config
+        self._params: dict[str, PlantParams] = {}
+        self.rng = np.random.Generator(np.random.PCG64(config["noise.seed"] if seed is None
+                                                       else seed))
+        self.state = np.zeros(K.N_STATE)
+        self.state[K.S_STAGE_Z] = config["stage.z_start"] if stage_z is None else stage_z
+        p = self._site_params(site)
+        self.site = site
+        self.hyst_y = np.zeros(p.hyst_r.shape[0])
+        self.mode_x = np.zeros((p.mode_weight.shape[0], 2))
+        self.delay = np.zeros(max(p.latency - 1, 0))
+        self.prony_x = np.zeros(p.prony_a.shape[0])
+        self.samples = 0  # 64-bit sample counter: samples stepped since power-up
+
+    def _site_params(self, site: str) -> PlantParams:
+        if site not in SITES:
+            raise ValueError(f"unknown site {site!r}: expected one of {SITES}")
+        if site not in self._params:
+            self._params[site] = plant_params(self.config, site)
+        return self._params[site]
+
+    @property
+    def params(self) -> PlantParams:
+        return self._site_params(self.site)
+
+    @property
+    def sample_rate(self) -> float:
+        return self.config["daq.sample_rate"]
+
+    @property
+    def stage_z(self) -> float:
+        """Coarse stage z position, m."""
+        return float(self.state[K.S_STAGE_Z])
+
+    @property
+    def in_contact(self) -> bool:
+        return bool(self.state[K.S_CONTACT])
+
+    def set_site(self, site: str) -> None:
+        """Put the tip over another site. The caller retracts first; contact memory is cleared."""
+        self._site_params(site)
+        self.site = site
+        self.prony_x = np.zeros(self.params.prony_a.shape[0])
+        self.state[[K.S_FORCE, K.S_INDENT, K.S_CONTACT]] = 0.0
+
+    def run(self, ao: np.ndarray, *, stage_velocity: float = 0.0,
+            stage_target: float = 0.0, stop_deflection: float = np.inf) -> PlantOutput:
+        """Step len(ao) samples with AO volts `ao`.
+
+        The coarse stage moves at `stage_velocity` (m/s, signed) towards `stage_target` (m),
+        stopping early when moving up and the measured deflection reaches `stop_deflection`.
+        """
+        ao = np.ascontiguousarray(ao, dtype=np.float64)
+        n = ao.shape[0]
+        p = self.params
+        noise = self.rng.standard_normal((n, NOISE_CHANNELS))
+        out = PlantOutput(np.empty(n, np.int16), np.empty(n), np.empty(n), np.empty(n),
+                          np.empty(n), 0, 0, -1, 0)
+        flags = np.zeros(K.N_FLAGS, np.int64)
+        flags[K.F_STAGE_STOP] = -1
+        K.step_block(ao, noise, p.scalars, p.hyst_r, p.hyst_w, p.mode_phi, p.mode_gamma,
+                     p.mode_weight, p.cant_phi, p.cant_chol, p.prony_a, p.prony_b, p.prony_j,
+                     self.state, self.hyst_y, self.mode_x, self.prony_x, self.delay,
+                     stage_velocity / self.sample_rate, stage_target, stop_deflection,
+                     out.ai_codes, out.z_piezo, out.force, out.indentation, out.deflection,
+                     flags)
+        out.ao_clipped, out.ai_clipped = int(flags[K.F_AO_CLIPPED]), int(flags[K.F_AI_CLIPPED])
+        out.stage_stop, out.contact_samples = int(flags[K.F_STAGE_STOP]), int(
+            flags[K.F_CONTACT_SAMPLES])
+        self.samples += n
+        return out
+
+
+def concat_outputs(parts: list[PlantOutput]) -> PlantOutput:
+    """Join consecutive block outputs into one."""
+    stops = [i0 + p.stage_stop for i0, p in zip(np.cumsum([0] + [len(p.ai_codes) for p in parts]),
+                                                   parts, strict=False) if p.stage_stop >= 0]
+    return PlantOutput(
+        np.concatenate([p.ai_codes for p in parts]),
+        np.concatenate([p.z_piezo for p in parts]),
+        np.concatenate([p.force for p in parts]),
+        np.concatenate([p.indentation for p in parts]),
+        np.concatenate([p.deflection for p in parts]),
+        sum(p.ao_clipped for p in parts), sum(p.ai_clipped for p in parts),
+        int(stops[0]) if stops else -1, sum(p.contact_samples for p in parts),
+    )

@@ -1,0 +1,3 @@
+from spmdaq.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,218 @@
+"""Physics of the emulated plant, checked against theory (not smoke)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import signal
+
+import firmware_sim as fs
+from firmware_sim.plant import kernel as K
+from firmware_sim.plant.params import BOLTZMANN, contact_constant, plant_params
+
+FS = 50e3
+INVOLS = 85e-9
+
+
+@pytest.fixture(scope="module")
+def config():
+    return fs.load_config()
+
+
+def seed_creep(config, t):
+    ji = np.asarray(config["samples.pdms.Ji"])
+    tau = np.asarray(config["samples.pdms.tau_i"])
+    return config["samples.pdms.J0"] + (ji * np.exp(-np.asarray(t)[..., None] / tau)).sum(-1)
+
+
+def seed_complex(config, omega):
+    ji = np.asarray(config["samples.pdms.Ji"])
+    tau = np.asarray(config["samples.pdms.tau_i"])
+    jwt = 1j * np.asarray(omega)[..., None] * tau
+    return config["samples.pdms.J0"] + (ji * jwt / (1 + jwt)).sum(-1)
+
+
+def multisine(period, lo, hi, seed=1):
+    f = np.fft.rfftfreq(period, 1 / FS)
+    spec = np.zeros(f.size, complex)
+    band = (f >= lo) & (f <= hi)
+    spec[band] = np.exp(2j * np.pi * np.random.default_rng(seed).random(band.sum()))
+    x = np.fft.irfft(spec, period)
+    return x / x.std()
+
+
+def test_resonance_from_white_noise_on_sapphire(config):
+    rng = np.random.default_rng(3)
+    n = 400_000
+    b, a = signal.butter(4, 8000, fs=FS)
+    drive = 1.0 + 0.02 * signal.lfilter(b, a, rng.standard_normal(n)) / 0.35
+    r = fs.simulate(config, drive, site="sapphire")
+    assert r.ao_clipped == 0 and r.ai_clipped == 0
+    f, pxy = signal.csd(drive[20000:], r.deflection[20000:], fs=FS, nperseg=2**14)
+    _, pxx = signal.welch(drive[20000:], fs=FS, nperseg=2**14)
+    mag = np.abs(pxy / pxx)
+    band = (f > 1000) & (f < 7000)
+    f_peak = f[band][np.argmax(mag[band])]
+    assert abs(f_peak / config["piezo.resonance_hz"] - 1) < 0.02
+    # Static gain of the small-signal transfer is in nm of deflection per volt.
+    assert 0.5 * 50 / 85 < np.median(mag[(f > 20) & (f < 300)]) < 1.1 * 50 / 85
+
+
+@pytest.mark.parametrize("width", [0.10, 0.15])
+def test_full_range_triangle_hysteresis_loop(config, width):
+    cfg = config.replace(**{"piezo.hysteresis_width": width})
+    period = 25_000  # 2 Hz: quasi-static for a 3.7 kHz scanner
+    tri = signal.sawtooth(2 * np.pi * np.arange(3 * period) / period + np.pi / 2, 0.5)
+    ao = 9.99 * tri
+    r = fs.simulate(cfg, ao, site="sapphire")
+    last = slice(2 * period, 3 * period)
+    z, u = r.z_piezo[last], ao[last]
+    rising = np.gradient(u) > 0
+    grid = np.linspace(-9, 9, 181)
+    up = np.interp(grid, u[rising][np.argsort(u[rising])], z[rising][np.argsort(u[rising])])
+    down = np.interp(grid, u[~rising][np.argsort(u[~rising])], z[~rising][np.argsort(u[~rising])])
+    stroke = z.max() - z.min()
+    assert np.max(down - up) / stroke == pytest.approx(width, rel=0.05)
+    # Full-range gain is the configured gain.
+    assert stroke / (2 * 9.99) == pytest.approx(cfg["piezo.gain_nm_per_volt"] * 1e-9, rel=0.02)
+    # A small excursion has a relatively narrower loop, as in real piezos.
+    small = 1.0 * tri
+    rs = fs.simulate(cfg, small, site="sapphire")
+    zs = rs.z_piezo[last]
+    zs_up = np.interp(0.0, small[last][rising][np.argsort(small[last][rising])],
+                      zs[rising][np.argsort(small[last][rising])])
+    zs_dn = np.interp(0.0, small[last][~rising][np.argsort(small[last][~rising])],
+                      zs[~rising][np.argsort(small[last][~rising])])
+    assert 0 < (zs_dn - zs_up) / (zs.max() - zs.min()) < 0.5 * width
+
+
+def test_hertz_on_sapphire_is_elastic(config):
+    ao = np.concatenate([np.linspace(0, 4, 50_000), np.linspace(4, 0.5, 50_000)])
+    r = fs.simulate(config, ao, site="sapphire")
+    c1 = contact_constant(config["cantilever.tip_radius"], config["samples.sapphire.poisson"])
+    e = config["samples.sapphire.youngs_modulus"]
+    touching = r.force > 1e-11
+    theory = r.indentation[touching] ** 1.5 / (c1 / e)
+    np.testing.assert_allclose(r.force[touching], theory, rtol=1e-2)
+    # Elastic: loading and unloading meet the same curve (no memory).
+    assert touching.sum() > 90_000
+
+
+def test_long_time_pdms_step_reaches_relaxed_hertz(config):
+    ao = np.concatenate([np.linspace(0, 1.5, 500), np.full(100_000, 1.5)])
+    r = fs.simulate(config, ao, site="pdms")
+    c1 = contact_constant(config["cantilever.tip_radius"], config["samples.pdms.poisson"])
+    tail = slice(-5000, None)
+    lhs = r.indentation[tail] ** 1.5
+    rhs = c1 * config["samples.pdms.J0"] * r.force[tail]
+    np.testing.assert_allclose(lhs, rhs, rtol=1e-2)
+
+
+def test_force_step_on_pdms_follows_creep_compliance(config):
+    """A prescribed surface that holds the force at P0 must give h^1.5 = C1 J(t) P0."""
+    p = plant_params(config, "pdms")
+    k = config["cantilever.spring_constant"]
+    c1 = p.scalars[14]
+    p0 = 0.65e-9
+    t = np.arange(1, 60_001) / FS
+    # The force rises linearly over the first sample (what the plant's integrator assumes),
+    # so the exact creep answer is J averaged over that sample.
+    ji = np.asarray(config["samples.pdms.Ji"])
+    tau = np.asarray(config["samples.pdms.tau_i"])
+    dt = 1 / FS
+    j_ramp = config["samples.pdms.J0"] + (
+        ji * tau / dt * (np.exp(-(t[:, None] - dt) / tau) - np.exp(-t[:, None] / tau))).sum(-1)
+    h_theory = (c1 * j_ramp * p0) ** (2 / 3)
+    surface = np.concatenate([[0.0], p0 / k + h_theory])
+    state = np.zeros(K.N_STATE)
+    force, h = K.contact_response(surface, k, c1, p.scalars[15], p.prony_a, p.prony_b,
+                                  p.prony_j, np.zeros(p.prony_a.size), state)
+    np.testing.assert_allclose(force[1:], p0, rtol=1e-9)
+    since_step = t - dt / 2  # the one-sample ramp is centred half a sample after t = 0
+    window = (since_step >= 1e-4) & (since_step <= 1.0)
+    lhs = h[1:][window] ** 1.5
+    rhs = c1 * seed_creep(config, since_step[window]) * p0
+    np.testing.assert_allclose(lhs, rhs, rtol=1e-2)
+    assert h[1:][window][-1] > 1.5 * h[1:][window][0]  # it really creeps
+
+
+def test_plant_obeys_lee_radok_for_its_own_force_history(config):
+    """Full plant, AO step: h^1.5 equals C1 * integral J(t-s) dP(s) from the continuous J."""
+    ao = np.concatenate([np.linspace(0, 1.5, 20), np.full(20_000, 1.5)])
+    r = fs.simulate(config, ao, site="pdms")
+    c1 = contact_constant(config["cantilever.tip_radius"], config["samples.pdms.poisson"])
+    dt = 1 / FS
+    ji = np.asarray(config["samples.pdms.Ji"])
+    tau = np.asarray(config["samples.pdms.tau_i"])
+    slope = np.diff(np.concatenate([[0.0], r.force])) / dt  # force linear over each sample
+    starts = np.arange(len(r.force)) * dt - dt
+    for n in (30, 100, 1000, 5000, 19_999):
+        tn = n * dt
+        a, b = starts[: n + 1], starts[: n + 1] + dt
+        # integral over [a, b] of J(tn - s) ds, in closed form
+        integ = config["samples.pdms.J0"] * (b - a) + (
+            ji * tau * (np.exp(-(tn - b)[:, None] / tau) - np.exp(-(tn - a)[:, None] / tau))
+        ).sum(-1)
+        expected = c1 * np.sum(slope[: n + 1] * integ)
+        assert r.indentation[n] ** 1.5 == pytest.approx(expected, rel=1e-6)
+
+
+def test_complex_compliance_measured_the_seed_way(config):
+    """Periodic broadband drive on sapphire and on PDMS; indentation is the difference."""
+    period, n_periods = 5000, 12
+    x = multisine(period, 10, 5000)
+    pre = 1.6 * np.linspace(0, 1, 5000)
+    ao = np.concatenate([pre, np.tile(1.6 + 0.04 * x, n_periods)])
+    rp = fs.simulate(config, ao, site="pdms")
+    rs = fs.simulate(config, ao, site="sapphire")
+    d_pdms = rp.deflection * INVOLS
+    h = rs.deflection * INVOLS - d_pdms
+    force = config["cantilever.spring_constant"] * d_pdms
+    steady = slice(len(pre) + 2 * period, None)
+    assert h[steady].min() > 0 and force[steady].min() > 0
+    q = np.fft.rfft((h[steady] ** 1.5).reshape(-1, period), axis=1).mean(0)
+    p = np.fft.rfft(force[steady].reshape(-1, period), axis=1).mean(0)
+    c1 = contact_constant(config["cantilever.tip_radius"], config["samples.pdms.poisson"])
+    f = np.fft.rfftfreq(period, 1 / FS)
+    band = (f >= 100) & (f <= 4500)
+    measured = q[band] / (c1 * p[band])
+    truth = seed_complex(config, 2 * np.pi * f[band])
+    assert np.max(np.abs(np.abs(measured) / np.abs(truth) - 1)) < 0.02
+    assert np.max(np.abs(np.angle(measured / truth))) < 0.020
+    # The material really is rate dependent over this band (compliance falls ~2x).
+    assert np.abs(truth[0]) / np.abs(truth[-1]) > 1.5
+
+
+def test_free_cantilever_thermal_variance_is_kT_over_k(config):
+    ao = np.concatenate([np.linspace(0, -2, 500), np.full(500_000, -2.0)])
+    r = fs.simulate(config, ao, site="pdms")
+    d = r.deflection[10_000:] * INVOLS
+    assert r.force[10_000:].max() == 0.0  # really out of contact
+    sensor = config["noise.deflection_rms"] ** 2
+    kt_k = BOLTZMANN * config["cantilever.temperature"] / config["cantilever.spring_constant"]
+    assert (np.var(d) - sensor) / kt_k == pytest.approx(1.0, abs=0.05)
+    # Its spectrum peaks at the configured free resonance.
+    f, pxx = signal.welch(d, fs=FS, nperseg=4096)
+    assert abs(f[np.argmax(pxx)] / config["cantilever.free_resonance_hz"] - 1) < 0.05
+
+
+def test_quantisation_and_clipping_are_flagged(config):
+    r = fs.simulate(config, np.array([0.0, 12.0, -12.0, 0.1]), site="sapphire")
+    assert r.ao_clipped == 2
+    lsb = 20 / 2**16
+    assert np.all(np.abs(r.deflection / lsb - np.round(r.deflection / lsb)) < 1e-9)
+    ramp = np.linspace(0, 9.99, 20_000)
+    big = fs.simulate(config, ramp, site="sapphire")
+    assert big.ai_clipped == 0  # 500 nm / 85 nm/V < 10 V
+    tiny = config.replace(**{"cantilever.invols_nm_per_volt": 20.0})
+    assert fs.simulate(tiny, ramp, site="sapphire").ai_clipped > 0
+
+
+def test_latency_is_the_documented_number_of_samples(config):
+    ao = np.zeros(200)
+    ao[50:] = 1.0
+    r = fs.simulate(config.replace(**{"noise.deflection_rms": 0.0,
+                                      "noise.drift_rate_rms": 0.0,
+                                      "cantilever.temperature": 0.0}), ao, site="sapphire")
+    first = np.flatnonzero(r.ai_codes != 0)[0]
+    assert first == 50 + config["daq.latency_samples"] == 50 + r.latency_samples
