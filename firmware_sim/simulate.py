@@ -17,6 +17,7 @@ class SimulationResult:
 
     deflection: np.ndarray  # AI volts, same length as the AO input
     ai_codes: np.ndarray  # int16 converter codes behind `deflection`
+    z_sensor: np.ndarray  # AI volts of the z position sensor (channel 1)
     z_piezo: np.ndarray  # m, truth: piezo displacement
     force: np.ndarray  # N, truth: tip-sample force
     indentation: np.ndarray  # m, truth
@@ -48,6 +49,7 @@ def simulate(config: Config, ao: np.ndarray, *, site: str = "pdms",
     lsb = plant.params.scalars[3]
     return SimulationResult(
         deflection=out.ai_codes.astype(np.float64) * lsb, ai_codes=out.ai_codes,
+        z_sensor=out.zsensor_codes.astype(np.float64) * lsb,
         z_piezo=out.z_piezo, force=out.force, indentation=out.indentation,
         true_deflection=out.deflection, ao_clipped=out.ao_clipped, ai_clipped=out.ai_clipped,
         sample_rate=plant.sample_rate, latency_samples=plant.params.latency, site=site,

@@ -216,3 +216,12 @@ def test_latency_is_the_documented_number_of_samples(config):
                                       "cantilever.temperature": 0.0}), ao, site="sapphire")
     first = np.flatnonzero(r.ai_codes != 0)[0]
     assert first == 50 + config["daq.latency_samples"] == 50 + r.latency_samples
+
+
+def test_z_sensor_reads_the_piezo_displacement(config):
+    ao = np.linspace(0, 3, 20_000)
+    r = fs.simulate(config, ao, site="sapphire")
+    gain = config["piezo.z_sensor_nm_per_volt"] * 1e-9
+    lsb = 20 / 2**16
+    tolerance = 5 * config["noise.z_sensor_rms"] + gain * lsb
+    assert np.max(np.abs(r.z_sensor * gain - r.z_piezo)) < tolerance

@@ -6,7 +6,8 @@ One call advances the plant over a block of samples. Signal chain per sample:
     hysteresis -> optional creep -> piezo modes (exact ZOH) -> sample surface height
     -> tip-sample contact (Hertz sphere, Lee-Radok Prony states, Newton solve)
        or free cantilever (exact thermal oscillator) -> + sensor noise + drift
-    -> deflection / invols -> 16-bit ADC (clip flagged)
+    -> deflection / invols -> 16-bit ADC (clip flagged)     (AI channel 0)
+    piezo z -> + sensor noise -> / z-sensor gain -> 16-bit ADC   (AI channel 1)
 
 Only +, -, *, /, sqrt, min, max and floor are used per sample, so the compiled kernel and
 its pure-Python form (`step_block.py_func`) produce bit-identical results.
@@ -116,15 +117,16 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                cant_phi, cant_chol, prony_a, prony_b, prony_j,
                state, hyst_y, mode_x, prony_x, delay,
                stage_velocity, stage_target, stop_deflection,
-               out_ai, out_z, out_force, out_indent, out_defl, flags):
+               out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
     """Advance the plant over len(ao) samples.
 
-    ao: AO volts (float64[n]); noise: standard normals (float64[n, 4]: sensor, thermal x2,
-    drift); sc: scalar parameters (see params.P_*); state, hyst_y, mode_x, prony_x, delay:
+    ao: AO volts (float64[n]); noise: standard normals (float64[n, 5]: sensor, thermal x2,
+    drift, z sensor); sc: scalar parameters (see params.P_*); state, hyst_y, mode_x, prony_x, delay:
     plant state, updated in place. The coarse stage moves at stage_velocity (m/sample,
     signed) until it reaches stage_target (m), or, while moving up, until the measured
     deflection reaches stop_deflection (m); the sample index of that stop goes to flags.
-    Outputs per sample: AI codes, piezo z (m), force (N), indentation (m), true deflection (m).
+    Outputs per sample: AI codes of deflection and z sensor, piezo z (m), force (N),
+    indentation (m), true deflection (m).
     """
     ao_lsb, ao_lo, ao_hi = sc[P.P_AO_LSB], sc[P.P_AO_CODE_MIN], sc[P.P_AO_CODE_MAX]
     ai_lsb, ai_lo, ai_hi = sc[P.P_AI_LSB], sc[P.P_AI_CODE_MIN], sc[P.P_AI_CODE_MAX]
@@ -133,6 +135,7 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
     k, invols = sc[P.P_SPRING], sc[P.P_INVOLS]
     sensor_rms, drift_step = sc[P.P_SENSOR_NOISE], sc[P.P_DRIFT_STEP]
     height, c1, jeff = sc[P.P_SITE_HEIGHT], sc[P.P_C1], sc[P.P_JEFF]
+    zs_gain, zs_rms = sc[P.P_ZSENSOR_GAIN], sc[P.P_ZSENSOR_NOISE]
     n_delay = delay.shape[0]
     n_hyst = hyst_r.shape[0]
     n_modes = mode_weight.shape[0]
@@ -214,7 +217,11 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
             if flags[F_STAGE_STOP] < 0:
                 flags[F_STAGE_STOP] = n
 
+        zs_code, zs_clipped = _quantize((z + zs_rms * noise[n, 4]) / zs_gain, ai_lsb, ai_lo, ai_hi)
+        if zs_clipped:
+            flags[F_AI_CLIPPED] += 1
         out_ai[n] = ai_code
+        out_zs[n] = zs_code
         out_z[n] = z
         out_force[n] = force
         out_indent[n] = h

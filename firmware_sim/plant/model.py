@@ -14,14 +14,15 @@ from firmware_sim.config import Config
 from firmware_sim.plant import kernel as K
 from firmware_sim.plant.params import SITES, PlantParams, plant_params
 
-NOISE_CHANNELS = 4  # sensor, thermal (2), drift
+NOISE_CHANNELS = 5  # deflection sensor, thermal (2), drift, z sensor
 
 
 @dataclass
 class PlantOutput:
     """Per-sample outputs of a run. AI in converter codes; the rest are the plant's truth (SI)."""
 
-    ai_codes: np.ndarray  # int16
+    ai_codes: np.ndarray  # int16, AI channel 0: deflection
+    zsensor_codes: np.ndarray  # int16, AI channel 1: z sensor
     z_piezo: np.ndarray  # m, piezo displacement
     force: np.ndarray  # N, tip-sample force
     indentation: np.ndarray  # m
@@ -93,15 +94,16 @@ class Plant:
         n = ao.shape[0]
         p = self.params
         noise = self.rng.standard_normal((n, NOISE_CHANNELS))
-        out = PlantOutput(np.empty(n, np.int16), np.empty(n), np.empty(n), np.empty(n),
-                          np.empty(n), 0, 0, -1, 0)
+        out = PlantOutput(np.empty(n, np.int16), np.empty(n, np.int16), np.empty(n),
+                          np.empty(n), np.empty(n), np.empty(n), 0, 0, -1, 0)
         flags = np.zeros(K.N_FLAGS, np.int64)
         flags[K.F_STAGE_STOP] = -1
         K.step_block(ao, noise, p.scalars, p.hyst_r, p.hyst_w, p.mode_phi, p.mode_gamma,
                      p.mode_weight, p.cant_phi, p.cant_chol, p.prony_a, p.prony_b, p.prony_j,
                      self.state, self.hyst_y, self.mode_x, self.prony_x, self.delay,
                      stage_velocity / self.sample_rate, stage_target, stop_deflection,
-                     out.ai_codes, out.z_piezo, out.force, out.indentation, out.deflection,
+                     out.ai_codes, out.zsensor_codes, out.z_piezo, out.force, out.indentation,
+                     out.deflection,
                      flags)
         out.ao_clipped, out.ai_clipped = int(flags[K.F_AO_CLIPPED]), int(flags[K.F_AI_CLIPPED])
         out.stage_stop, out.contact_samples = int(flags[K.F_STAGE_STOP]), int(
@@ -116,6 +118,7 @@ def concat_outputs(parts: list[PlantOutput]) -> PlantOutput:
                                                    parts, strict=False) if p.stage_stop >= 0]
     return PlantOutput(
         np.concatenate([p.ai_codes for p in parts]),
+        np.concatenate([p.zsensor_codes for p in parts]),
         np.concatenate([p.z_piezo for p in parts]),
         np.concatenate([p.force for p in parts]),
         np.concatenate([p.indentation for p in parts]),

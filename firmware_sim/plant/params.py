@@ -26,7 +26,8 @@ P_GAIN, P_CREEP_FRACTION, P_CREEP_DECAY = 6, 7, 8
 P_SPRING, P_INVOLS, P_SENSOR_NOISE, P_DRIFT_STEP = 9, 10, 11, 12
 P_SITE_HEIGHT, P_C1, P_JEFF = 13, 14, 15
 P_LATENCY, P_HYST_LINEAR = 16, 17
-N_SCALARS = 18
+P_ZSENSOR_GAIN, P_ZSENSOR_NOISE = 18, 19
+N_SCALARS = 20
 
 
 @dataclass(frozen=True)
@@ -173,6 +174,8 @@ def plant_params(config: Config, site: str) -> PlantParams:
     s[P_SENSOR_NOISE] = config["noise.deflection_rms"]
     s[P_DRIFT_STEP] = config["noise.drift_rate_rms"] * np.sqrt(dt)
     s[P_LATENCY] = config["daq.latency_samples"]
+    s[P_ZSENSOR_GAIN] = config["piezo.z_sensor_nm_per_volt"] * 1e-9
+    s[P_ZSENSOR_NOISE] = config["noise.z_sensor_rms"]
     cant_phi, cant_chol = free_cantilever(k, config["cantilever.free_resonance_hz"],
                                           config["cantilever.quality_factor"],
                                           config["cantilever.temperature"], dt)

@@ -1,0 +1,768 @@
+"""Model-less inversion-based iterative control (MIIC) on the FFT bins of one period.
+
+Seed paper (Kim, Zou et al., APL 93, 133103, 2008), Eq. 1:
+
+    u_0(jw) = alpha * z_d(jw)
+    u_k(jw) = u_{k-1}(jw) * z_d(jw) / z_{k-1}(jw)      (k >= 1, z_{k-1}(jw) != 0)
+
+and Eq. 2: with a noise-to-signal ratio |z_n(jw)| / |z_d(jw)| <= eps(w) < 1 - sqrt(2)/2 the
+iteration converges to a relative tracking error of at most 2 (1 - eps) eps / (1 - 2 eps) < 1.
+
+Everything here is a pure function of measured spectra; no plant model is built. Inputs are in
+volts, deflections in metres, frequencies in hertz. The desired trajectory is one period (copy)
+of a periodic signal, the hardware plays that period ``copies`` times and the measured
+deflection of all copies comes back; copy 1 absorbs transients and hysteresis memory, copies
+2..n are steady state: their mean estimates z_{k-1}, their spread estimates |z_n|.
+
+Choices that differ from the bare Eq. 1 (see docs/miic.md):
+- bins whose estimated NSR fails Eq. 2 (with a safety factor), or whose measured output is too
+  small or too noisy to divide by, are HELD at their previous value instead of set to zero;
+- bins above the cutoff are kept at zero drive;
+- the DC bin (normal load) is by default updated incrementally with the low-frequency gain
+  measured on the same trial, u_dc += (z_d,dc - z_dc) / g, because the deflection is an affine
+  function of the drive (contact offset) and the bare ratio update diverges at DC when the
+  offset exceeds the normal load; ``dc_mode="ratio"`` gives the bare Eq. 1 at DC;
+- a next input outside the analog-output limits is refused with a ValueError, never clipped.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from spmdaq.signals import Excitation, in_band_bins, rfft_frequencies
+
+__all__ = [
+    "NSR_LIMIT",
+    "AlphaChoice",
+    "FrequencyResponse",
+    "MiicLearner",
+    "SteadyState",
+    "Step",
+    "TrackingMetrics",
+    "Verdict",
+    "choose_alpha",
+    "eq2_error_bound",
+    "estimate_frequency_response",
+    "initial_spectrum",
+    "miic_update",
+    "noise_to_signal_ratio",
+    "nsr_threshold",
+    "split_copies",
+    "steady_state",
+    "tracking_metrics",
+    "update_mask",
+]
+
+NSR_LIMIT: float = 1.0 - np.sqrt(2.0) / 2.0
+"""Eq. 2 bound on the noise-to-signal ratio, 1 - sqrt(2)/2 ~= 0.2929."""
+
+_ZERO_MEAN_RTOL = 1e-9
+
+
+def nsr_threshold(safety: float = 0.5) -> float:
+    """NSR below which a bin is updated: ``safety * (1 - sqrt(2)/2)``, 0 < safety <= 1."""
+    if not 0.0 < safety <= 1.0:
+        raise ValueError(f"nsr safety factor must be in (0, 1], got {safety!r}")
+    return safety * NSR_LIMIT
+
+
+def eq2_error_bound(eps: np.ndarray | float) -> np.ndarray:
+    """Eq. 2 limit of |z_k - z_d| / |z_d|: 2 (1 - eps) eps / (1 - 2 eps); inf for eps >= 1/2."""
+    eps = np.asarray(eps, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = 2.0 * (1.0 - eps) * eps / (1.0 - 2.0 * eps)
+    return np.where(eps < 0.5, bound, np.inf)
+
+
+def split_copies(z: np.ndarray, copies: int) -> np.ndarray:
+    """Reshape a measured record of ``copies`` periods to (copies, copy_length).
+
+    ``z`` is either 1-D of length copies * copy_length or already 2-D (copies, copy_length).
+    Raises ValueError on a length mismatch or non-finite samples.
+    """
+    z = np.asarray(z, dtype=float)
+    if z.ndim == 1:
+        if copies < 1 or z.size % copies:
+            raise ValueError(f"record of {z.size} samples does not split into {copies} copies")
+        z = z.reshape(copies, z.size // copies)
+    elif z.ndim != 2 or z.shape[0] != copies:
+        raise ValueError(f"expected {copies} copies, got an array of shape {z.shape}")
+    if not np.all(np.isfinite(z)):
+        raise ValueError("measured record contains non-finite samples")
+    return z
+
+
+@dataclass(frozen=True, eq=False)
+class SteadyState:
+    """Mean and per-bin noise of the steady-state copies of one trial.
+
+    mean : (copy_length,) mean deflection over the steady copies (m).
+    spectrum : rfft of ``mean`` (unnormalised numpy FFT scaling).
+    noise : per-bin estimate of |z_n| for ``spectrum``, i.e. the standard deviation of the
+        MEAN of the steady copies (per-copy spread / sqrt(n_steady)), same FFT scaling.
+    n_steady : number of steady copies averaged.
+    """
+
+    mean: np.ndarray
+    spectrum: np.ndarray
+    noise: np.ndarray
+    n_steady: int
+
+
+def _smooth_bins(power: np.ndarray, width: int) -> np.ndarray:
+    """Centred moving average over ``width`` bins, edge-normalised; DC is left unsmoothed."""
+    if width <= 1:
+        return power
+    kernel = np.ones(width)
+    out = power.copy()
+    body = power[1:]
+    out[1:] = np.convolve(body, kernel, mode="same") / np.convolve(
+        np.ones_like(body), kernel, mode="same"
+    )
+    return out
+
+
+def steady_state(
+    z: np.ndarray, copies: int, *, discard: int = 1, smoothing_bins: int = 9
+) -> SteadyState:
+    """Estimate the periodic response and its per-bin noise from repeated copies.
+
+    Parameters
+    ----------
+    z : measured deflection (m), all copies (see split_copies).
+    copies : number of copies in ``z``.
+    discard : leading copies dropped as transient (default 1).
+    smoothing_bins : width of the moving average applied to the per-bin spread (odd, >= 1);
+        with few copies the per-bin variance estimate has only 2 (n_steady - 1) degrees of
+        freedom, and the noise spectrum is smooth, so neighbouring bins are pooled.
+
+    The spread between the steady copies measures everything that does not repeat from period
+    to period (sensor noise, disturbances, drift); the unbiased per-copy variance
+    sum|Z_i - mean|^2 / (m - 1) is divided by m for the noise of the mean.
+    """
+    zc = split_copies(z, copies)
+    if not 0 <= discard < copies:
+        raise ValueError(f"discard must be in [0, {copies}), got {discard!r}")
+    steady = zc[discard:]
+    m = steady.shape[0]
+    if m < 2:
+        raise ValueError(
+            f"need at least 2 steady-state copies to estimate the noise, got {m} "
+            f"({copies} copies, {discard} discarded)"
+        )
+    if int(smoothing_bins) != smoothing_bins or smoothing_bins < 1 or smoothing_bins % 2 == 0:
+        raise ValueError(f"smoothing_bins must be an odd positive integer, got {smoothing_bins!r}")
+    spectra = np.fft.rfft(steady, axis=1)
+    mean_spectrum = spectra.mean(axis=0)
+    per_copy_var = np.sum(np.abs(spectra - mean_spectrum) ** 2, axis=0) / (m - 1)
+    noise = np.sqrt(_smooth_bins(per_copy_var, int(smoothing_bins)) / m)
+    return SteadyState(
+        mean=steady.mean(axis=0), spectrum=mean_spectrum, noise=noise, n_steady=m
+    )
+
+
+def noise_to_signal_ratio(noise: np.ndarray, zd_spectrum: np.ndarray) -> np.ndarray:
+    """Per-bin NSR eps = |z_n| / |z_d| (inf where z_d is zero)."""
+    mag = np.abs(zd_spectrum)
+    return np.divide(
+        noise, mag, out=np.full(mag.shape, np.inf), where=mag > 0.0
+    )
+
+
+def update_mask(
+    state: SteadyState,
+    zd_spectrum: np.ndarray,
+    eligible: np.ndarray,
+    *,
+    nsr_safety: float = 0.5,
+    min_output_fraction: float = 1e-3,
+) -> np.ndarray:
+    """Bins that may be updated by the ratio u * z_d / z.
+
+    A bin is updated when it is ``eligible`` (DC and 0 < f <= cutoff), its NSR relative to the
+    desired output passes Eq. 2 with the safety factor, and the measured output is safe to
+    divide by: its noise is below the same threshold relative to |z| itself and
+    |z| >= min_output_fraction * |z_d| (so one step changes a bin's drive by at most a factor
+    1 / min_output_fraction). An exactly zero output fails both tests without any division.
+    """
+    thr = nsr_threshold(nsr_safety)
+    z_mag = np.abs(state.spectrum)
+    trackable = noise_to_signal_ratio(state.noise, zd_spectrum) < thr
+    divisible = (state.noise < thr * z_mag) & (z_mag >= min_output_fraction * np.abs(zd_spectrum))
+    return eligible & trackable & divisible & (z_mag > 0.0)
+
+
+def initial_spectrum(zd_spectrum: np.ndarray, alpha: float, eligible: np.ndarray) -> np.ndarray:
+    """Eq. 1, k = 0: u_0 = alpha * z_d on the eligible bins, zero elsewhere (V, FFT scaling)."""
+    return np.where(eligible, alpha * zd_spectrum, 0.0)
+
+
+def miic_update(
+    u_spectrum: np.ndarray, z_spectrum: np.ndarray, zd_spectrum: np.ndarray, mask: np.ndarray
+) -> np.ndarray:
+    """Eq. 1, k >= 1: u_k = u_{k-1} z_d / z_{k-1} on ``mask``, u_{k-1} held elsewhere."""
+    out = np.array(u_spectrum, dtype=complex, copy=True)
+    out[mask] = u_spectrum[mask] * zd_spectrum[mask] / z_spectrum[mask]
+    return out
+
+
+@dataclass(frozen=True)
+class TrackingMetrics:
+    """Tracking errors of one trial, all dimensionless.
+
+    in_band : RMS of the part of (z - z_d) with 0 < f <= cutoff / RMS(z_d - mean z_d).
+    full_band : RMS(z - z_d) / RMS(z_d - mean z_d) (all frequencies, DC included).
+    max_error : max|z - z_d| / max|z_d - mean z_d|.
+    dc_error : (mean z - mean z_d) / mean z_d, the normal-load error; nan when z_d has no
+        normal load (|mean z_d| <= 1e-9 RMS(z_d - mean z_d), i.e. zero up to rounding).
+    """
+
+    in_band: float
+    full_band: float
+    max_error: float
+    dc_error: float
+
+
+def tracking_metrics(
+    z: np.ndarray, zd: np.ndarray, sample_rate: float, cutoff_hz: float
+) -> TrackingMetrics:
+    """Tracking errors of the (mean steady-state) deflection ``z`` against one period ``zd``.
+
+    Both are 1-D arrays of the same length in metres, one period long (the in-band part is
+    taken on the FFT bins of that period).
+    """
+    z = np.asarray(z, dtype=float)
+    zd = np.asarray(zd, dtype=float)
+    if z.shape != zd.shape or z.ndim != 1:
+        raise ValueError(f"z and zd must be 1-D of equal length, got {z.shape} and {zd.shape}")
+    n = z.size
+    err = z - zd
+    ac = zd - zd.mean()
+    ref_rms = np.sqrt(np.mean(ac**2))
+    if not ref_rms > 0.0:
+        raise ValueError("zd has no variation: the relative metrics are undefined")
+    band = in_band_bins(n, sample_rate, cutoff_hz)
+    err_in_band = np.fft.irfft(np.where(band, np.fft.rfft(err), 0.0), n=n)
+    mean_zd = zd.mean()
+    has_load = abs(mean_zd) > _ZERO_MEAN_RTOL * ref_rms
+    return TrackingMetrics(
+        in_band=float(np.sqrt(np.mean(err_in_band**2)) / ref_rms),
+        full_band=float(np.sqrt(np.mean(err**2)) / ref_rms),
+        max_error=float(np.max(np.abs(err)) / np.max(np.abs(ac))),
+        dc_error=float((z.mean() - mean_zd) / mean_zd) if has_load else float("nan"),
+    )
+
+
+def _low_frequency_gain(
+    z_spectrum: np.ndarray,
+    u_spectrum: np.ndarray,
+    usable: np.ndarray,
+    frequencies: np.ndarray,
+    band_hz: float,
+) -> float | None:
+    """Median of Re(z/u) over the usable bins at f <= band_hz (at least the 3 lowest usable)."""
+    idx = np.flatnonzero(usable & (frequencies > 0.0))
+    if idx.size == 0:
+        return None
+    low = idx[frequencies[idx] <= band_hz]
+    if low.size < 3:
+        low = idx[:3]
+    gain = float(np.median(np.real(z_spectrum[low] / u_spectrum[low])))
+    return gain if np.isfinite(gain) and gain != 0.0 else None
+
+
+@dataclass(frozen=True, eq=False)
+class FrequencyResponse:
+    """Drive-to-deflection response measured with a probe trial.
+
+    frequencies : Hz, rfft bins of one copy.
+    response : complex gain (m/V) per bin, nan where not estimated.
+    valid : bool per bin, True where ``response`` was estimated (in band, probe content
+        present, output NSR below the threshold).
+    dc_gain : low-frequency gain (m/V), median Re(response) at the lowest valid bins.
+    input_dc : mean of the probe drive (V).
+    output_dc : mean of the steady-state probe deflection (m).
+    """
+
+    frequencies: np.ndarray
+    response: np.ndarray
+    valid: np.ndarray
+    dc_gain: float
+    input_dc: float
+    output_dc: float
+
+    @property
+    def offset(self) -> float:
+        """Affine intercept (m): deflection at zero drive, if the DC gain held down to 0 V."""
+        return self.output_dc - self.dc_gain * self.input_dc
+
+    @property
+    def peak_gain(self) -> float:
+        """max |response| over the valid bins (m/V)."""
+        return float(np.max(np.abs(self.response[self.valid])))
+
+
+def estimate_frequency_response(
+    u_copy: np.ndarray,
+    z: np.ndarray,
+    *,
+    copies: int,
+    sample_rate: float,
+    cutoff_hz: float,
+    discard: int = 1,
+    smoothing_bins: int = 9,
+    max_nsr: float = 0.1,
+    dc_gain_band_hz: float = 50.0,
+) -> FrequencyResponse:
+    """Estimate G(jw) = z / u on the FFT bins of one period from a probe trial.
+
+    Parameters
+    ----------
+    u_copy : one period of the probe drive (V); it should carry broadband content up to the
+        cutoff (e.g. a small band-limited white noise around a contact-keeping DC level).
+    z : measured deflection (m) of all copies of the probe.
+    copies, discard, smoothing_bins : as in steady_state.
+    max_nsr : a bin is kept when the noise of the mean output is below max_nsr * |z|.
+    dc_gain_band_hz : bins up to this frequency give the DC gain.
+    """
+    u_copy = np.asarray(u_copy, dtype=float)
+    state = steady_state(z, copies, discard=discard, smoothing_bins=smoothing_bins)
+    if state.mean.size != u_copy.size:
+        raise ValueError(
+            f"probe drive has {u_copy.size} samples per copy, measurement {state.mean.size}"
+        )
+    n = u_copy.size
+    f = rfft_frequencies(n, sample_rate)
+    band = in_band_bins(n, sample_rate, cutoff_hz)
+    u_spec = np.fft.rfft(u_copy)
+    u_mag = np.abs(u_spec)
+    if not np.any(u_mag[band] > 0.0):
+        raise ValueError("probe drive has no content in (0, cutoff]")
+    valid = (
+        band
+        & (u_mag > 1e-6 * np.max(u_mag[band]))
+        & (state.noise < max_nsr * np.abs(state.spectrum))
+    )
+    if not np.any(valid):
+        raise ValueError("probe response is buried in noise at every in-band bin")
+    response = np.full(f.shape, np.nan + 0j)
+    response[valid] = state.spectrum[valid] / u_spec[valid]
+    dc_gain = _low_frequency_gain(state.spectrum, u_spec, valid, f, dc_gain_band_hz)
+    if dc_gain is None:
+        raise ValueError("could not estimate the low-frequency gain from the probe")
+    return FrequencyResponse(
+        frequencies=f,
+        response=response,
+        valid=valid,
+        dc_gain=dc_gain,
+        input_dc=float(u_copy.mean()),
+        output_dc=float(state.mean.mean()),
+    )
+
+
+@dataclass(frozen=True)
+class AlphaChoice:
+    """Initial MIIC gain and DC drive chosen from a probe.
+
+    alpha : V/m, u_0 = alpha * z_d on the in-band bins.
+    dc_input : V, first-trial drive mean expected to give mean(z_d).
+    dc_gain, peak_gain : probe's low-frequency and peak |gain| (m/V).
+    predicted_min_deflection, predicted_max_deflection : first-trial deflection extremes (m)
+        predicted from the probe response.
+    """
+
+    alpha: float
+    dc_input: float
+    dc_gain: float
+    peak_gain: float
+    predicted_min_deflection: float
+    predicted_max_deflection: float
+
+
+def choose_alpha(
+    response: FrequencyResponse,
+    zd_copy: np.ndarray,
+    *,
+    min_deflection: float = 0.5e-9,
+    margin: float = 0.5,
+) -> AlphaChoice:
+    """Choose alpha so the first trial stays in contact despite the resonance.
+
+    The DC-gain inverse alpha = 1 / G(0) would drive the resonance hard (|alpha G| ~ 1/(2
+    zeta) there), so alpha = sign(G(0)) / max|G| is used: no in-band bin is amplified above
+    the desired amplitude. The first-trial deflection mean(z_d) + irfft(alpha G z_d) is then
+    predicted from the probe response (bins the probe could not measure count at gain 1); if
+    its deepest dip would use more than ``margin`` of the room mean(z_d) - min_deflection,
+    alpha is scaled down to fit. The DC drive is set by the affine DC relation of the probe.
+
+    Raises ValueError if mean(z_d) <= min_deflection (no room at all).
+    """
+    zd_copy = np.asarray(zd_copy, dtype=float)
+    n = zd_copy.size
+    if n != response.frequencies.size * 2 - 2 and n != response.frequencies.size * 2 - 1:
+        raise ValueError("zd_copy length does not match the probe's FFT grid")
+    if not 0.0 < margin <= 1.0:
+        raise ValueError(f"margin must be in (0, 1], got {margin!r}")
+    zd_mean = float(zd_copy.mean())
+    room = zd_mean - min_deflection
+    if not room > 0.0:
+        raise ValueError(
+            f"mean desired deflection {zd_mean:.4g} m is not above min_deflection "
+            f"{min_deflection:.4g} m: there is no normal load to keep contact"
+        )
+    zd_spec = np.fft.rfft(zd_copy)
+    zd_spec[0] = 0.0
+    alpha = float(np.sign(response.dc_gain)) / response.peak_gain
+    loop_gain = np.where(response.valid, alpha * np.nan_to_num(response.response), 1.0)
+    loop_gain[0] = 0.0
+    predicted_ac = np.fft.irfft(loop_gain * zd_spec, n=n)
+    dip = -float(predicted_ac.min())
+    if dip > margin * room:
+        scale = margin * room / dip
+        alpha *= scale
+        predicted_ac *= scale
+    return AlphaChoice(
+        alpha=alpha,
+        dc_input=response.input_dc + (zd_mean - response.output_dc) / response.dc_gain,
+        dc_gain=response.dc_gain,
+        peak_gain=response.peak_gain,
+        predicted_min_deflection=zd_mean + float(predicted_ac.min()),
+        predicted_max_deflection=zd_mean + float(predicted_ac.max()),
+    )
+
+
+class Verdict(enum.StrEnum):
+    """Outcome of one MIIC iteration."""
+
+    CONTINUE = "continue"
+    CONVERGED = "converged"
+    ITERATION_LIMIT = "iteration_limit"
+    DIVERGING = "diverging"
+
+
+@dataclass(frozen=True, eq=False)
+class Step:
+    """Result of feeding one measured trial to MiicLearner.update.
+
+    iteration : k of the trial just measured (0 for the first input).
+    played_input : u_k, one copy (V).
+    metrics : tracking errors of trial k (on the mean of its steady copies).
+    verdict : CONTINUE, or a terminal verdict.
+    next_input : one copy (V): u_{k+1} on CONTINUE; the best input so far otherwise.
+    update_mask : bool per rfft bin, True where u_{k+1} was updated from trial k (all False on
+        a terminal verdict).
+    nsr : per-bin NSR estimate eps = |z_n| / |z_d| of trial k.
+    dc_gain : low-frequency gain (m/V) used for the incremental DC update.
+    """
+
+    iteration: int
+    played_input: np.ndarray
+    metrics: TrackingMetrics
+    verdict: Verdict
+    next_input: np.ndarray
+    update_mask: np.ndarray
+    nsr: np.ndarray
+    dc_gain: float
+
+    @property
+    def done(self) -> bool:
+        return self.verdict is not Verdict.CONTINUE
+
+
+class MiicLearner:
+    """Pure MIIC state machine (no I/O): propose an input, digest the measured response.
+
+    Usage::
+
+        learner = MiicLearner(zd_copy, sample_rate=50e3, cutoff_hz=4500.0, alpha=a,
+                              dc_input=v0, ao_limits=(-10.0, 10.0))
+        u = learner.first_input()
+        while True:
+            z = measure(u)            # caller: tile u over the copies, pre-roll, play, read m
+            step = learner.update(z)
+            if step.done:
+                break
+            u = step.next_input
+        u_final = learner.best_input
+
+    Parameters
+    ----------
+    zd_copy : one period of the desired deflection (m).
+    sample_rate : Hz.  cutoff_hz : band edge (Hz); drive above it is kept at zero.
+    alpha : V/m, first-trial gain (see choose_alpha); nonzero.
+    ao_limits : (min, max) analog-output volts; an input outside is refused (ValueError).
+    copies : copies per trial; discard_copies : leading copies dropped as transient.
+    dc_input : first-trial drive mean (V); default alpha * mean(zd_copy) (pure Eq. 1).
+    dc_gain : m/V fallback for the incremental DC update when no low bin is usable on a trial;
+        default 1 / alpha.
+    dc_mode : "incremental" (default, affine-safe) or "ratio" (bare Eq. 1 at DC).
+    target_error : CONVERGED when metrics.in_band <= target_error.
+    max_iterations : trial k = max_iterations is the last one (so at most max_iterations + 1
+        trials); ITERATION_LIMIT after it.
+    nsr_safety, min_output_fraction : see update_mask.  nsr_smoothing_bins : see steady_state.
+    dc_gain_band_hz : bins up to this frequency estimate the DC gain on each trial.
+    growth_tolerance : DIVERGING when the in-band error grew by more than this relative amount
+        on two consecutive trials.
+    """
+
+    def __init__(
+        self,
+        zd_copy: np.ndarray,
+        *,
+        sample_rate: float,
+        cutoff_hz: float,
+        alpha: float,
+        ao_limits: tuple[float, float],
+        copies: int = 3,
+        discard_copies: int = 1,
+        dc_input: float | None = None,
+        dc_gain: float | None = None,
+        dc_mode: Literal["incremental", "ratio"] = "incremental",
+        target_error: float = 0.01,
+        max_iterations: int = 10,
+        nsr_safety: float = 0.5,
+        nsr_smoothing_bins: int = 9,
+        min_output_fraction: float = 1e-3,
+        dc_gain_band_hz: float = 50.0,
+        growth_tolerance: float = 0.0,
+    ) -> None:
+        zd = np.asarray(zd_copy, dtype=float)
+        if zd.ndim != 1 or zd.size < 2 or not np.all(np.isfinite(zd)):
+            raise ValueError("zd_copy must be a finite 1-D array of at least 2 samples")
+        if not (np.isfinite(alpha) and alpha != 0.0):
+            raise ValueError(f"alpha must be finite and nonzero, got {alpha!r}")
+        lo, hi = (float(v) for v in ao_limits)
+        if not lo < hi:
+            raise ValueError(f"ao_limits must be (min, max) with min < max, got {ao_limits!r}")
+        if copies - discard_copies < 2 or discard_copies < 0:
+            raise ValueError(
+                f"need at least 2 steady-state copies: copies={copies}, "
+                f"discard_copies={discard_copies}"
+            )
+        if dc_mode not in ("incremental", "ratio"):
+            raise ValueError(f"dc_mode must be 'incremental' or 'ratio', got {dc_mode!r}")
+        if max_iterations < 0:
+            raise ValueError(f"max_iterations must be >= 0, got {max_iterations!r}")
+        nsr_threshold(nsr_safety)  # validates
+        if (
+            int(nsr_smoothing_bins) != nsr_smoothing_bins
+            or nsr_smoothing_bins < 1
+            or nsr_smoothing_bins % 2 == 0
+        ):
+            raise ValueError(
+                f"nsr_smoothing_bins must be an odd positive integer, got {nsr_smoothing_bins!r}"
+            )
+
+        self._zd = zd
+        self._n = zd.size
+        self._sample_rate = float(sample_rate)
+        self._cutoff_hz = float(cutoff_hz)
+        self._frequencies = rfft_frequencies(self._n, sample_rate)
+        self._in_band = in_band_bins(self._n, sample_rate, cutoff_hz)
+        if not np.any(self._in_band):
+            raise ValueError("no FFT bin of one copy lies in (0, cutoff]")
+        self._eligible = self._in_band.copy()
+        self._eligible[0] = True
+        self._zd_spec = np.fft.rfft(zd)
+        self._ao_limits = (lo, hi)
+        self._copies = int(copies)
+        self._discard = int(discard_copies)
+        self._dc_mode = dc_mode
+        self._dc_gain = float(dc_gain) if dc_gain is not None else 1.0 / float(alpha)
+        self._target = float(target_error)
+        self._max_iterations = int(max_iterations)
+        self._nsr_safety = float(nsr_safety)
+        self._smoothing = int(nsr_smoothing_bins)
+        self._min_output_fraction = float(min_output_fraction)
+        self._dc_gain_band_hz = float(dc_gain_band_hz)
+        self._growth_tolerance = float(growth_tolerance)
+
+        u_spec = initial_spectrum(self._zd_spec, float(alpha), self._eligible)
+        if dc_input is not None:
+            u_spec[0] = float(dc_input) * self._n
+        self._u_spec = u_spec
+        self._u = np.fft.irfft(u_spec, n=self._n)
+        self._u0 = self._u.copy()
+        self._iteration = 0
+        self._history: list[Step] = []
+        self._best_input = self._u.copy()
+        self._best_metrics: TrackingMetrics | None = None
+        self._finished = False
+
+    @classmethod
+    def from_excitation(
+        cls,
+        excitation: Excitation,
+        *,
+        alpha: float,
+        ao_limits: tuple[float, float],
+        **kwargs: Any,
+    ) -> MiicLearner:
+        """Build from a spmdaq.signals.Excitation (one copy, its rate, cutoff and copies)."""
+        return cls(
+            excitation.copy,
+            sample_rate=excitation.sample_rate,
+            cutoff_hz=excitation.cutoff_hz,
+            alpha=alpha,
+            ao_limits=ao_limits,
+            copies=excitation.copies,
+            **kwargs,
+        )
+
+    # -- read-only state -------------------------------------------------------------------
+    @property
+    def frequencies(self) -> np.ndarray:
+        """Frequencies (Hz) of the rfft bins of one copy."""
+        return self._frequencies
+
+    @property
+    def in_band(self) -> np.ndarray:
+        """Bool per bin: 0 < f <= cutoff."""
+        return self._in_band
+
+    @property
+    def copy_length(self) -> int:
+        return self._n
+
+    @property
+    def copies(self) -> int:
+        return self._copies
+
+    @property
+    def iteration(self) -> int:
+        """k of the input to be played next (the one update() expects the response of)."""
+        return self._iteration
+
+    @property
+    def done(self) -> bool:
+        return self._finished
+
+    @property
+    def history(self) -> Sequence[Step]:
+        return tuple(self._history)
+
+    @property
+    def current_input(self) -> np.ndarray:
+        """The input (V, one copy) whose measured response update() expects next."""
+        return self._u.copy()
+
+    @property
+    def best_input(self) -> np.ndarray:
+        """The played input with the lowest in-band error so far (u_0 before any trial)."""
+        return self._best_input.copy()
+
+    @property
+    def best_metrics(self) -> TrackingMetrics | None:
+        return self._best_metrics
+
+    # -- protocol --------------------------------------------------------------------------
+    def first_input(self) -> np.ndarray:
+        """u_0 (V, one copy): alpha * z_d on the in-band bins, DC from dc_input.
+
+        Raises ValueError if u_0 is outside ao_limits (choose a smaller alpha).
+        """
+        self._check_limits(self._u0, "first input u_0")
+        return self._u0.copy()
+
+    def update(self, z_measured: np.ndarray) -> Step:
+        """Digest the measured deflection (m, all copies) of the current input.
+
+        Returns the Step of this trial. On CONTINUE, ``next_input`` is u_{k+1}, which must be
+        played next. Raises ValueError if u_{k+1} would leave ao_limits: the learner then
+        finishes, the trial still counts for best_input/best_metrics but adds no Step to
+        history. Raises RuntimeError if the learner has already finished.
+        """
+        if self._finished:
+            raise RuntimeError("the MIIC learner has finished; use best_input")
+        state = steady_state(
+            z_measured, self._copies, discard=self._discard, smoothing_bins=self._smoothing
+        )
+        if state.mean.size != self._n:
+            raise ValueError(
+                f"measured copies have {state.mean.size} samples, expected {self._n}"
+            )
+        k = self._iteration
+        metrics = tracking_metrics(state.mean, self._zd, self._sample_rate, self._cutoff_hz)
+        nsr = noise_to_signal_ratio(state.noise, self._zd_spec)
+        played = self._u.copy()
+        if self._best_metrics is None or metrics.in_band < self._best_metrics.in_band:
+            self._best_metrics = metrics
+            self._best_input = played.copy()
+
+        errors = [s.metrics.in_band for s in self._history] + [metrics.in_band]
+        grow = 1.0 + self._growth_tolerance
+        if metrics.in_band <= self._target:
+            verdict = Verdict.CONVERGED
+        elif len(errors) >= 3 and errors[-1] > errors[-2] * grow and errors[-2] > errors[-3] * grow:
+            verdict = Verdict.DIVERGING
+        elif k >= self._max_iterations:
+            verdict = Verdict.ITERATION_LIMIT
+        else:
+            verdict = Verdict.CONTINUE
+
+        no_update = np.zeros(self._frequencies.shape, dtype=bool)
+        if verdict is not Verdict.CONTINUE:
+            step = Step(k, played, metrics, verdict, self._best_input.copy(), no_update, nsr,
+                        self._dc_gain)
+            self._history.append(step)
+            self._finished = True
+            return step
+
+        mask = update_mask(
+            state,
+            self._zd_spec,
+            self._eligible,
+            nsr_safety=self._nsr_safety,
+            min_output_fraction=self._min_output_fraction,
+        )
+        gain = _low_frequency_gain(
+            state.spectrum, self._u_spec, mask & self._in_band, self._frequencies,
+            self._dc_gain_band_hz,
+        )
+        if gain is not None:
+            self._dc_gain = gain
+        if self._dc_mode == "incremental":
+            dc_ok = bool(nsr[0] < nsr_threshold(self._nsr_safety))
+            mask[0] = False
+            next_spec = miic_update(self._u_spec, state.spectrum, self._zd_spec, mask)
+            if dc_ok:
+                next_spec[0] = self._u_spec[0] + (self._zd_spec[0] - state.spectrum[0]) / (
+                    self._dc_gain
+                )
+            mask[0] = dc_ok
+        else:
+            next_spec = miic_update(self._u_spec, state.spectrum, self._zd_spec, mask)
+        next_spec[~self._eligible] = 0.0
+        next_spec[0] = next_spec[0].real
+        next_u = np.fft.irfft(next_spec, n=self._n)
+
+        try:
+            self._check_limits(next_u, f"next input u_{k + 1}")
+        except ValueError:
+            self._finished = True
+            raise
+        step = Step(k, played, metrics, verdict, next_u.copy(), mask, nsr, self._dc_gain)
+        self._history.append(step)
+        self._u_spec = next_spec
+        self._u = next_u
+        self._iteration = k + 1
+        return step
+
+    def _check_limits(self, u: np.ndarray, what: str) -> None:
+        lo, hi = self._ao_limits
+        u_min, u_max = float(u.min()), float(u.max())
+        if u_min < lo:
+            raise ValueError(
+                f"{what} reaches {u_min:.6g} V, below the lower AO limit {lo:.6g} V; refusing "
+                f"to clip (best_input holds the best input so far)"
+            )
+        if u_max > hi:
+            raise ValueError(
+                f"{what} reaches {u_max:.6g} V, above the upper AO limit {hi:.6g} V; refusing "
+                f"to clip (best_input holds the best input so far)"
+            )
