@@ -10,22 +10,34 @@ docs/discovery.md and parsed by `spmdaq.discovery`.
 from __future__ import annotations
 
 import ipaddress
+import random
 import re
+import select
 import socket
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from urllib.parse import urlsplit
 
-from zeroconf import NonUniqueNameException, ServiceInfo, Zeroconf
+from zeroconf import (
+    DNSIncoming,
+    DNSOutgoing,
+    DNSQuestion,
+    NonUniqueNameException,
+    ServiceInfo,
+    Zeroconf,
+)
 
-SERVICE_TYPE = "_spmdaq._tcp.local."
+from spmdaq.discovery import DEFAULT_INTERFACES, SERVICE_TYPE, open_zeroconf, packed_address
+
 TXT_VERSION = "1"
-DEFAULT_INTERFACES: tuple[str, ...] = ("127.0.0.1",)
 
 _SERIAL_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,39}")
 _MAX_TXT_STRING = 255  # bytes per "key=value" string (RFC 6763 section 6.1)
-_IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux; absent from Python 3.11
+_MDNS_GROUP_V4 = "224.0.0.251"
+_MDNS_PORT = 5353
+_TYPE_SRV, _CLASS_IN = 33, 1
 
 
 class AdvertiseError(RuntimeError):
@@ -105,16 +117,6 @@ class TargetAdvert:
         return txt
 
 
-def _packed_address(address: str) -> bytes:
-    try:
-        ip = ipaddress.ip_address(address)
-    except ValueError:
-        raise ValueError(f"interface {address!r} is not an IP address") from None
-    if ip.is_unspecified:
-        raise ValueError(f"interface {address!r}: name the addresses to advertise on")
-    return ip.packed
-
-
 def service_info(advert: TargetAdvert, interfaces: Sequence[str] = DEFAULT_INTERFACES,
                  *, service_type: str = SERVICE_TYPE) -> ServiceInfo:
     """The zeroconf record set for `advert`, with A/AAAA records for exactly `interfaces`."""
@@ -127,37 +129,61 @@ def service_info(advert: TargetAdvert, interfaces: Sequence[str] = DEFAULT_INTER
         port=advert.port,
         properties=advert.to_txt(),
         server=f"spmdaq-{host}.local.",
-        addresses=[_packed_address(a) for a in interfaces],
+        addresses=[packed_address(a) for a in interfaces],
     )
 
 
-def _receive_only_joined_groups(zc: Zeroconf) -> None:
-    # zeroconf's listen socket is bound to 0.0.0.0:5353. On Linux such a socket also receives
-    # mDNS multicast arriving on interfaces it never joined (if any other socket joined there)
-    # unless IP_MULTICAST_ALL is cleared; clearing it keeps us deaf to those interfaces.
-    sock = getattr(getattr(zc, "engine", None), "_listen_socket", None)
-    if sock is None or sock.family != socket.AF_INET:
-        return
+def name_in_use(name: str, interfaces: Sequence[str] = DEFAULT_INTERFACES,
+                wait: float = 0.25) -> bool:
+    """True if some responder answers for service `name` on one of the IPv4 `interfaces`.
+
+    A one-shot (legacy unicast) SRV query from an ephemeral port: responders must answer it
+    by unicast to that port at once. `wait` is in seconds. IPv6 interfaces are not asked.
+    """
+    # zeroconf's own probes are QU questions answered by unicast to port 5353; on one host
+    # every mDNS socket shares 127.0.0.1:5353 and the kernel hands such an answer to one of
+    # them, often another instance's, so a duplicate on the same host can go unnoticed.
+    socks = []
     try:
-        sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
-    except OSError:
-        pass
-
-
-def open_zeroconf(interfaces: Sequence[str] = DEFAULT_INTERFACES) -> Zeroconf:
-    """A Zeroconf instance that sends and listens on exactly the given interface addresses."""
-    for address in interfaces:
-        _packed_address(address)
-    zc = Zeroconf(interfaces=list(interfaces))
-    _receive_only_joined_groups(zc)
-    return zc
+        for address in interfaces:
+            if ipaddress.ip_address(address).version != 4:
+                continue
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(sock)
+            sock.bind((address, 0))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(address))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+        if not socks:
+            return False
+        query = DNSOutgoing(0, multicast=False, id_=random.randint(1, 0xFFFF))
+        query.add_question(DNSQuestion(name, _TYPE_SRV, _CLASS_IN))
+        packets = query.packets()
+        deadline = time.monotonic() + wait
+        for attempt in range(2):  # a repeat halfway, in case one datagram was dropped
+            for sock in socks:
+                for packet in packets:
+                    sock.sendto(packet, (_MDNS_GROUP_V4, _MDNS_PORT))
+            until = deadline - wait / 2 if attempt == 0 else deadline
+            while (remaining := until - time.monotonic()) > 0:
+                readable, _, _ = select.select(socks, [], [], remaining)
+                for sock in readable:
+                    data, _ = sock.recvfrom(9000)
+                    incoming = DNSIncoming(data)
+                    if incoming.valid and incoming.id == query.id and any(
+                            r.name.lower() == name.lower() for r in incoming.answers()):
+                        return True
+        return False
+    finally:
+        for sock in socks:
+            sock.close()
 
 
 class Advertiser:
     """Registers `advert` on enter, unregisters (goodbye packets) and closes on exit.
 
     Raises `AdvertiseError` on enter if another responder already owns the instance name
-    (a target with the same serial number is advertised on the link).
+    (a target with the same serial number, compared case-insensitively as DNS does, is
+    advertised): first `name_in_use` asks (0.25 s), then zeroconf's standard probing runs.
     """
 
     def __init__(self, info: TargetAdvert, interfaces: Sequence[str] = DEFAULT_INTERFACES,
@@ -173,12 +199,16 @@ class Advertiser:
         return self.service_info.name
 
     @property
-    def registered(self) -> bool:
-        return self._zc is not None
+    def zeroconf(self) -> Zeroconf | None:
+        """The running Zeroconf instance while registered, else None."""
+        return self._zc
 
     def __enter__(self) -> Advertiser:
         if self._zc is not None:
             raise RuntimeError("Advertiser is already registered")
+        if name_in_use(self.name, self.interfaces):
+            raise AdvertiseError(f"{self.name} is already advertised (duplicate serial "
+                                 f"{self.advert.serial!r})")
         zc = open_zeroconf(self.interfaces)
         try:
             zc.register_service(self.service_info)

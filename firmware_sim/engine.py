@@ -101,6 +101,40 @@ def make_clock(name: str, config: Config) -> FreerunClock | RealtimeClock:
 BlockCallback = Callable[[int, PlantOutput], None]
 
 
+class EngineTask:
+    """One task's block stepping under the engine's clock: `step(ao)` runs one block."""
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self.clock = make_clock(engine.clock_name, engine.config)
+        self.k = 0
+        engine.timing = TimingStats(block_period=engine.block_size / engine.sample_rate)
+        self.clock.start()
+
+    def wait_turn(self) -> None:
+        """Sleep until the next block may be computed (realtime) or return at once."""
+        self.clock.before_block(self.k)
+
+    def deadline(self) -> float | None:
+        """perf_counter time by which the next block must be computed (realtime), or None."""
+        if isinstance(self.clock, RealtimeClock):
+            return self.clock._t0 + (self.k + 1) * self.clock.block_period
+        return None
+
+    def step(self, ao: np.ndarray, **stage) -> PlantOutput:
+        engine = self.engine
+        t = time.perf_counter()
+        out = engine.plant.run(ao, **stage)
+        tet = time.perf_counter() - t
+        over = self.clock.overrun(self.k)
+        engine.timing.add(tet, over)
+        engine.timing_total.add(tet, over)
+        self.k += 1
+        if len(ao):
+            engine.hold_volts = float(ao[-1])
+        return out
+
+
 class Engine:
     """Owns the plant and steps it in fixed blocks under a clock.
 
@@ -122,34 +156,43 @@ class Engine:
     def sample_counter(self) -> int:
         return self.plant.samples
 
+    def reset(self, seed: int) -> None:
+        """Power-cycle the plant: rest state, stage at its start position, noise reseeded."""
+        self.plant = Plant(self.config, seed=seed)
+        self.hold_volts = 0.0
+        self.timing = TimingStats(block_period=self.block_size / self.sample_rate)
+
+    def set_sample_rate(self, rate: float) -> None:
+        """Re-derive the plant's discrete coefficients for a new sample rate; state is kept."""
+        self.config = self.config.replace(**{"daq.sample_rate": float(rate)})
+        self.sample_rate = self.config["daq.sample_rate"]
+        self.plant.config = self.config
+        self.plant._params.clear()
+        self.timing = TimingStats(block_period=self.block_size / self.sample_rate)
+
+    def task(self) -> EngineTask:
+        return EngineTask(self)
+
     def _blocks(self, n: int, make_ao: Callable[[int, int], np.ndarray], *,
                 on_block: BlockCallback | None = None,
                 should_stop: Callable[[], bool] | None = None,
                 **stage) -> tuple[PlantOutput, bool]:
         """Step n samples in blocks; returns the joined output and whether a stop came first."""
-        clock = make_clock(self.clock_name, self.config)
-        self.timing = TimingStats(block_period=self.timing.block_period)
+        task = self.task()
         parts: list[PlantOutput] = []
         stopped = False
-        clock.start()
-        for k, i0 in enumerate(range(0, n, self.block_size)):
+        for i0 in range(0, n, self.block_size):
             if should_stop is not None and should_stop():
                 stopped = True
                 break
             i1 = min(i0 + self.block_size, n)
-            clock.before_block(k)
-            t = time.perf_counter()
+            task.wait_turn()
             first = self.plant.samples
-            out = self.plant.run(make_ao(i0, i1), **stage)
-            tet = time.perf_counter() - t
-            over = clock.overrun(k)
-            self.timing.add(tet, over)
-            self.timing_total.add(tet, over)
+            out = task.step(make_ao(i0, i1), **stage)
             parts.append(out)
             if on_block is not None:
                 on_block(first, out)
             if out.stage_stop >= 0 and stage:
-                stage = {}
                 break
         joined = concat_outputs(parts) if parts else concat_outputs([self.plant.run(np.empty(0))])
         return joined, stopped
@@ -160,13 +203,12 @@ class Engine:
         ao = np.asarray(ao, dtype=np.float64)
         out, _ = self._blocks(len(ao), lambda i0, i1: ao[i0:i1], on_block=on_block,
                               should_stop=should_stop)
-        if len(out.ai_codes):
-            self.hold_volts = float(ao[len(out.ai_codes) - 1])
         return out
 
     def hold(self, n: int, **stage) -> PlantOutput:
         """Step n samples with AO held at its last value (stage may move meanwhile)."""
-        out, _ = self._blocks(n, lambda i0, i1: np.full(i1 - i0, self.hold_volts), **stage)
+        hold = self.hold_volts
+        out, _ = self._blocks(n, lambda i0, i1: np.full(i1 - i0, hold), **stage)
         return out
 
     def move_stage_z(self, target: float, *, stop_deflection: float = np.inf,
@@ -188,6 +230,7 @@ class Engine:
         """Lateral move to another site; takes `stage.move_time`. Retract before calling."""
         if self.plant.in_contact:
             raise RuntimeError("retract before moving to another site")
+        self.plant._site_params(site)  # refuse an unknown site before moving
         out = self.hold(int(round(self.config["stage.move_time"] * self.sample_rate)))
         self.plant.set_site(site)
         return out

@@ -20,18 +20,36 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(DEFAULT_CONFIG_TEXT if args.config is None else config.to_toml())
         return 0
-    from firmware_sim.engine import Engine
+    from firmware_sim.server.run import serve_until_signalled, start_target
 
-    clock = args.clock or config["engine.clock"]
-    engine = Engine(config, clock=clock)
-    engine.hold(config["engine.block_size"])  # compile and settle before serving
+    if args.serial and args.tcp:
+        print("spmdaq emulate: choose one of --serial and --tcp", file=sys.stderr)
+        return 2
+    host, port = "127.0.0.1", 0
+    if args.tcp:
+        host, _, port_text = args.tcp.rpartition(":")
+        try:
+            port = int(port_text)
+        except ValueError:
+            print(f"spmdaq emulate: --tcp wants HOST:PORT, got {args.tcp!r}", file=sys.stderr)
+            return 2
+        host = host or "127.0.0.1"
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    print(f"target ready: {clock} clock, {config['daq.sample_rate']:g} S/s, "
-          f"site {engine.plant.site}", flush=True)
-    stop.wait()
+    target = start_target(config, link="serial" if args.serial else "tcp", host=host,
+                          port=port, clock=args.clock, advertise=args.advertise)
+    print(f"listening {target.url}", flush=True)
+    print(f"stage {target.stage.endpoint}  clock {target.core.engine.clock_name}  "
+          f"{config['daq.sample_rate']:g} S/s", flush=True)
+    serve_until_signalled(target, stop)
     return 0
+
+
+def _cmd_discover(args: argparse.Namespace) -> int:
+    from spmdaq.discovery import cli_discover
+
+    return cli_discover(args.timeout, args.json)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,7 +61,19 @@ def build_parser() -> argparse.ArgumentParser:
                      help="print the full configuration and exit")
     emu.add_argument("--clock", choices=("realtime", "freerun"),
                      help="engine clock (default: engine.clock of the config)")
+    link = emu.add_mutually_exclusive_group()
+    link.add_argument("--serial", action="store_true",
+                      help="serve on a pseudo-terminal (prints listening serial:///dev/pts/N)")
+    link.add_argument("--tcp", metavar="HOST:PORT",
+                      help="serve on TCP (default 127.0.0.1 with a free port)")
+    emu.add_argument("--advertise", action="store_true",
+                     help="announce the target with zeroconf as _spmdaq._tcp.local. (127.0.0.1)")
     emu.set_defaults(func=_cmd_emulate)
+    disc = sub.add_parser("discover", help="list targets announced with zeroconf (127.0.0.1)")
+    disc.add_argument("--timeout", type=float, default=2.0, metavar="S",
+                      help="seconds to listen (default 2)")
+    disc.add_argument("--json", action="store_true", help="print a JSON array")
+    disc.set_defaults(func=_cmd_discover)
     return parser
 
 

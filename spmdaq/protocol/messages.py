@@ -489,14 +489,16 @@ class IdentifyReply(Message):
 @dataclass
 class Configure(_Fixed):
     """Requested sample rate (Hz), range indices into the channels' range lists, block size
-    (samples per DATA frame, 1..MAX_DATA_SAMPLES)."""
+    (samples per DATA frame; block_size * enabled AI channels <= MAX_DATA_SAMPLES) and the
+    mask of AI channels captured (bit i = AI channel i; bit 0, deflection, must be set)."""
 
     TYPE = MsgType.CONFIGURE
-    FMT = struct.Struct("<dBBH")
+    FMT = struct.Struct("<dBBHB")
     sample_rate_hz: float
     ao_range_index: int = 0
     ai_range_index: int = 0
     block_size: int = 1000
+    ai_channels: int = 1
 
 
 @dataclass
@@ -504,13 +506,14 @@ class ConfigureReply(_Fixed):
     """Configuration in force: actual (coerced) sample rate in Hz, ranges in V."""
 
     TYPE = MsgType.CONFIGURE_REPLY
-    FMT = struct.Struct("<dffffH")
+    FMT = struct.Struct("<dffffHB")
     sample_rate_hz: float
     ao_min_v: float
     ao_max_v: float
     ai_min_v: float
     ai_max_v: float
     block_size: int
+    ai_channels: int = 1
 
 
 @dataclass
@@ -680,8 +683,10 @@ class FetchDone(_Fixed):
 
 @dataclass
 class Data(_WithCodes):
-    """AI codes; first_counter = 64-bit sample counter of codes[0]. ai_backlog = AI samples
-    still queued after this frame; ao_queued = AO samples waiting in the stream FIFO."""
+    """AI codes; first_counter = 64-bit sample counter of the first sample. With several AI
+    channels enabled the codes are interleaved per sample (ch a, ch b, ch a, ch b, ...).
+    ai_backlog = AI samples still queued after this frame; ao_queued = AO samples waiting in
+    the stream FIFO. Counts are in samples, not codes."""
 
     TYPE = MsgType.DATA
     FMT = struct.Struct("<QII")

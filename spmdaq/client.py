@@ -1,0 +1,205 @@
+"""Protocol client: requests and replies over any transport (docs/protocol.md).
+
+A reader thread decodes every incoming frame: replies go to the waiting request, pushed
+(ASYNC) DATA frames to the stream queue, async ERRORs (run aborts) are kept and raised in
+the caller. A failure of the reader thread itself (the link died) is raised in the caller
+of the next request, never lost.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+from spmdaq.protocol import (
+    MAX_CHUNK_SAMPLES,
+    Data,
+    ErrorReply,
+    Fetch,
+    FetchDone,
+    Frame,
+    FrameDecoder,
+    Hello,
+    Message,
+    MsgType,
+    ProtocolError,
+    RunAbortedError,
+    decode_message,
+)
+from spmdaq.transports.base import Transport, TransportClosed
+
+SEQ_MOD = 1 << 16
+
+
+class TargetError(RuntimeError):
+    """Base of host-side errors about the target."""
+
+
+class TargetTimeout(TargetError, TimeoutError):
+    """The target did not answer in time."""
+
+
+class TargetLost(TargetError, ConnectionError):
+    """The link to the target is gone (it died, or the cable/socket closed)."""
+
+
+@dataclass
+class StreamChunk:
+    """One pushed DATA frame: first sample counter, codes (interleaved), backlog."""
+
+    first_counter: int
+    codes: object
+    ai_backlog: int
+    ao_queued: int
+    async_seq: int
+
+
+@dataclass
+class _Pending:
+    seq: int
+    frames: list[Frame] = field(default_factory=list)
+    done: threading.Event = field(default_factory=threading.Event)
+    multi: bool = False
+
+
+class ProtocolClient:
+    """Stop-and-wait protocol session over a `Transport`."""
+
+    def __init__(self, transport: Transport, *, timeout: float = 5.0):
+        self.transport = transport
+        self.timeout = timeout
+        self._seq = 0
+        self._lock = threading.Lock()  # one request at a time
+        self._pending: _Pending | None = None
+        self._pending_lock = threading.Lock()
+        self.stream: queue.Queue[StreamChunk] = queue.Queue()
+        self.async_errors: list[ProtocolError] = []
+        self.framing_errors = 0
+        self._reader_error: BaseException | None = None
+        self._closed = threading.Event()
+        self._reader = threading.Thread(target=self._read_loop, name="spmdaq-reader",
+                                        daemon=True)
+        self._reader.start()
+        self.version = self.request(Hello(1, 1)).version
+
+    # ---------------------------------------------------------------- reader thread
+
+    def _read_loop(self) -> None:
+        decoder = FrameDecoder()
+        try:
+            while not self._closed.is_set():
+                data = self.transport.read(0.1)
+                if not data:
+                    continue
+                for item in decoder.feed(data):
+                    if isinstance(item, Frame):
+                        self._dispatch(item)
+                    else:
+                        self.framing_errors += 1
+        except TransportClosed as exc:
+            if not self._closed.is_set():
+                self._reader_error = TargetLost(str(exc))
+        except BaseException as exc:  # surfaced in the caller, never lost
+            self._reader_error = exc
+        finally:
+            with self._pending_lock:
+                if self._pending is not None:
+                    self._pending.done.set()
+
+    def _dispatch(self, frame: Frame) -> None:
+        if frame.is_async:
+            msg = decode_message(frame)
+            if isinstance(msg, Data):
+                self.stream.put(StreamChunk(msg.first_counter, msg.codes, msg.ai_backlog,
+                                            msg.ao_queued, frame.seq))
+            elif isinstance(msg, ErrorReply):
+                self.async_errors.append(msg.to_exception())
+                self.stream.put(StreamChunk(-1, None, 0, 0, frame.seq))  # wake readers
+            return
+        with self._pending_lock:
+            pending = self._pending
+            if pending is None or frame.seq != pending.seq:
+                return  # a late reply to a request that already timed out
+            pending.frames.append(frame)
+            final = not (pending.multi and frame.msg_type == MsgType.DATA)
+            if final:
+                pending.done.set()
+
+    # ---------------------------------------------------------------- requests
+
+    def _check_alive(self) -> None:
+        if self._reader_error is not None:
+            err = self._reader_error
+            if isinstance(err, TargetError):
+                raise type(err)(str(err))
+            raise TargetLost(f"reader thread failed: {err!r}") from err
+
+    def _exchange(self, msg: Message, timeout: float | None, multi: bool) -> list[Frame]:
+        with self._lock:
+            self._check_alive()
+            if isinstance(msg, Hello):
+                self._seq = 0
+            seq = self._seq
+            pending = _Pending(seq, multi=multi)
+            with self._pending_lock:
+                self._pending = pending
+            try:
+                self.transport.write(msg.encode(seq))
+            except TransportClosed as exc:
+                raise TargetLost(str(exc)) from exc
+            self._seq = (seq + 1) % SEQ_MOD
+            limit = self.timeout if timeout is None else timeout
+            deadline = time.monotonic() + limit
+            while True:
+                got = len(pending.frames)
+                if pending.done.wait(min(0.05, max(deadline - time.monotonic(), 0))):
+                    break
+                if len(pending.frames) > got:  # multi-frame replies extend the deadline
+                    deadline = time.monotonic() + limit
+                self._check_alive()
+                if time.monotonic() > deadline:
+                    with self._pending_lock:
+                        self._pending = None
+                    raise TargetTimeout(f"no reply to {type(msg).__name__} within {limit:g} s")
+            with self._pending_lock:
+                self._pending = None
+            self._check_alive()
+            return pending.frames
+
+    def request(self, msg: Message, *, timeout: float | None = None) -> Message:
+        """Send one request and return its reply; an ERROR reply is raised as ProtocolError."""
+        frames = self._exchange(msg, timeout, multi=False)
+        reply = decode_message(frames[-1])
+        if isinstance(reply, ErrorReply):
+            raise reply.to_exception()
+        return reply
+
+    def fetch(self, offset: int, count: int, *, timeout: float | None = None
+              ) -> tuple[int, list[Data]]:
+        """FETCH: the DATA frames of [offset, offset + count) and the first counter."""
+        frames = self._exchange(Fetch(offset, count), timeout, multi=True)
+        msgs = [decode_message(f) for f in frames]
+        if isinstance(msgs[-1], ErrorReply):
+            raise msgs[-1].to_exception()
+        done = msgs[-1]
+        assert isinstance(done, FetchDone)
+        data = [m for m in msgs[:-1] if isinstance(m, Data)]
+        return done.first_counter, data
+
+    def raise_async(self) -> None:
+        """Raise the first pending run-abort error the target pushed, if any."""
+        if self.async_errors:
+            err = self.async_errors.pop(0)
+            if isinstance(err, RunAbortedError):
+                raise err
+            raise err
+
+    def close(self) -> None:
+        self._closed.set()
+        self._reader.join(1.0)
+        self.transport.close()
+
+
+MAX_LOAD_CHUNK = MAX_CHUNK_SAMPLES

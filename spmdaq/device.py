@@ -1,0 +1,375 @@
+"""The DAQ device and task API, shaped after nidaqmx: configure -> arm -> start -> read ->
+wait -> stop, tasks as context managers.
+
+AO (the piezo drive) is master; AI runs on the same sample clock and start trigger, so AI
+sample n of a capture belongs to AO sample n - `latency_samples`, always. Volts at this
+boundary; converter codes and counters below it (the backend).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from spmdaq.backends import backend_class
+from spmdaq.backends.base import (
+    Backend,
+    DeviceInfo,
+    FaultFlags,
+    Limits,
+    RunMode,
+    RunStatus,
+    TargetState,
+    Trigger,
+    TriggerEdge,
+    TriggerSource,
+)
+from spmdaq.client import TargetError
+from spmdaq.protocol import ProtocolError, code_to_volts, first_limit_violation, volts_to_code
+
+DEFAULT_LIMITS = Limits(ao_min_v=-10.0, ao_max_v=10.0, ao_slew_v_per_sample=1.0,
+                        deflection_max_v=8.0)
+
+
+class LimitError(ValueError):
+    """An AO waveform breaks the safety limits; refused before anything is sent."""
+
+
+class SampleGapError(RuntimeError):
+    """Sample counters of a capture or stream are not contiguous: data was lost."""
+
+
+class RunFault(RuntimeError):
+    """The target aborted the run (deflection limit, overflow, underrun, internal)."""
+
+    def __init__(self, message: str, status: RunStatus):
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass(frozen=True)
+class Capture:
+    """AI samples of one run. `volts[name]` per channel; counters are the target's."""
+
+    first_counter: int
+    volts: dict[str, np.ndarray]
+    codes: np.ndarray  # (n, channels) int16
+    sample_rate: float
+    latency_samples: int
+    complete: bool  # False when the run was aborted or stopped early
+
+    @property
+    def counters(self) -> np.ndarray:
+        return self.first_counter + np.arange(len(self.codes), dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.codes)
+
+
+@dataclass(frozen=True)
+class StreamRead:
+    """Samples read from a continuous task, with the target's backlog after them."""
+
+    first_counter: int
+    volts: dict[str, np.ndarray]
+    backlog: int
+
+
+def open(url: str = "emu://", **options) -> Device:  # noqa: A001 - the public verb
+    """Open the target at `url`: ``emu://``, ``serial://...``, ``tcp://host:port`` or any
+    scheme a backend plugin registered under the ``spmdaq.backends`` entry points."""
+    scheme = url.split("://", 1)[0] if "://" in url else ""
+    if not scheme:
+        raise ValueError(f"not a device URL: {url!r} (expected scheme://...)")
+    backend = backend_class(scheme).open(url, **options)
+    try:
+        return Device(backend, url)
+    except BaseException:
+        backend.close()
+        raise
+
+
+class Device:
+    """One target: identity, channels, safety limits, tasks and (if it has one) the stage."""
+
+    def __init__(self, backend: Backend, url: str = ""):
+        self.backend = backend
+        self.url = url
+        self.info: DeviceInfo = backend.identify()
+        ao = self.info.channel("ao", 0)
+        self.ao_range: tuple[float, float] = ao.ranges[0]
+        self.ai_ranges = {c.name: c.ranges[0] for c in self.info.channels if c.direction == "ai"}
+        self._limits = backend.set_limits(DEFAULT_LIMITS)
+        self._stage = None
+        self._task: Task | None = None
+
+    # ---------------------------------------------------------------- limits
+
+    @property
+    def limits(self) -> Limits:
+        return self._limits
+
+    def set_limits(self, limits: Limits) -> Limits:
+        """Install safety limits; the host checks them before sending, the target again."""
+        self._limits = self.backend.set_limits(limits)
+        return self._limits
+
+    def check_waveform(self, volts: np.ndarray, *, previous_volts: float | None = None,
+                       wraps: bool = False) -> np.ndarray:
+        """Codes of `volts` if they respect the limits, else LimitError naming the sample."""
+        volts = np.asarray(volts, dtype=np.float64)
+        if volts.ndim != 1 or not len(volts) or not np.all(np.isfinite(volts)):
+            raise LimitError("AO waveform must be a non-empty 1-D array of finite volts")
+        codes = volts_to_code(volts, *self.ao_range)
+        played = np.concatenate([codes, codes[:1]]) if wraps else codes
+        prev = None if previous_volts is None else int(volts_to_code(previous_volts,
+                                                                     *self.ao_range))
+        bad = first_limit_violation(played, self._limits, self.ao_range, previous_code=prev)
+        if bad is not None:
+            v = volts[bad % len(volts)]
+            lim = self._limits
+            raise LimitError(
+                f"AO sample {bad % len(volts)} ({v:.4f} V) breaks the safety limits "
+                f"[{lim.ao_min_v:g}, {lim.ao_max_v:g}] V, slew {lim.ao_slew_v_per_sample:g} "
+                "V/sample")
+        return codes
+
+    # ---------------------------------------------------------------- tasks
+
+    def task(self, *, sample_rate: float, mode: str = "finite", n_samples: int = 0,
+             ai_channels: Sequence[str] = ("deflection",), trigger: str = "software",
+             trigger_line: int = 0, trigger_edge: str = "rising",
+             block_size: int = 1000) -> Task:
+        """A new AO+AI task; returns it configured (the actual rate is `task.sample_rate`)."""
+        return Task(self, sample_rate=sample_rate, mode=mode, n_samples=n_samples,
+                    ai_channels=ai_channels, trigger=trigger, trigger_line=trigger_line,
+                    trigger_edge=trigger_edge, block_size=block_size)
+
+    def acquire(self, ao_volts: np.ndarray, *, sample_rate: float,
+                ai_channels: Sequence[str] = ("deflection",), timeout: float = 600.0
+                ) -> Capture:
+        """One xPC-style finite run: download `ao_volts`, trigger, wait, upload the capture."""
+        with self.task(sample_rate=sample_rate, n_samples=len(ao_volts),
+                       ai_channels=ai_channels) as task:
+            task.write(ao_volts)
+            task.start()
+            task.wait(timeout)
+            return task.read()
+
+    def status(self) -> RunStatus:
+        return self.backend.status()
+
+    def reset(self, seed: int = 0) -> None:
+        """Reset the target (stops any run, counter to 0, plant reseeded with `seed`)."""
+        self.backend.reset(seed)
+        self._limits = self.backend.set_limits(self._limits)
+
+    @property
+    def hold_volts(self) -> float:
+        """AO value the target holds between runs, V."""
+        return float(code_to_volts(self.backend.status().ao_hold_code, *self.ao_range))
+
+    @property
+    def stage(self):
+        """The sample stage (a CAN node), connected on first use via the target's endpoint."""
+        if self._stage is None:
+            from spmdaq.stage import Stage
+
+            if not self.info.can_endpoint:
+                raise RuntimeError(f"{self.info.model} {self.info.serial} reports no stage")
+            self._stage = Stage.connect(self.info.can_endpoint)
+        return self._stage
+
+    def close(self) -> None:
+        if self._task is not None:
+            self._task.close()
+        if self._stage is not None:
+            self._stage.close()
+            self._stage = None
+        self.backend.close()
+
+    def __enter__(self) -> Device:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class Task:
+    """An AO+AI task on one sample clock and start trigger (finite or continuous)."""
+
+    def __init__(self, device: Device, *, sample_rate: float, mode: str, n_samples: int,
+                 ai_channels: Sequence[str], trigger: str, trigger_line: int,
+                 trigger_edge: str, block_size: int):
+        if device._task is not None and not device._task.closed:
+            raise RuntimeError("the device already has an open task; close it first")
+        if mode not in ("finite", "continuous"):
+            raise ValueError("mode must be 'finite' or 'continuous'")
+        self.device = device
+        self.mode = RunMode.FINITE if mode == "finite" else RunMode.CONTINUOUS
+        if self.mode == RunMode.FINITE and n_samples <= 0:
+            raise ValueError("a finite task needs n_samples > 0")
+        self.n_samples = int(n_samples)
+        info = device.info
+        self.ai_names = [info.channel("ai", name).name for name in ai_channels]
+        ids = [info.channel("ai", name).id for name in ai_channels]
+        if 0 not in ids:
+            raise ValueError("the deflection channel (AI 0) must be captured")
+        self._ai_ids = sorted(ids)
+        self.ai_names = [info.channel("ai", i).name for i in self._ai_ids]
+        if trigger not in ("software", "digital_edge"):
+            raise ValueError("trigger must be 'software' or 'digital_edge'")
+        self.trigger = Trigger(
+            TriggerSource.SOFTWARE if trigger == "software" else TriggerSource.DIGITAL_EDGE,
+            trigger_line, TriggerEdge.RISING if trigger_edge == "rising" else TriggerEdge.FALLING)
+        self.sample_rate = device.backend.configure(sample_rate, self._ai_ids, block_size)
+        self.latency_samples = info.latency_samples
+        self.start_counter: int | None = None
+        self._next_write: int | None = None
+        self._next_read: int | None = None
+        self._loaded = False
+        self._armed = False
+        self._started = False
+        self.closed = False
+        self._credit_granted = 0
+        self._received = 0
+        device._task = self
+
+    # ---------------------------------------------------------------- lifecycle
+
+    def write(self, volts: np.ndarray) -> None:
+        """Finite: download the AO waveform (played cyclically if shorter than n_samples).
+        Continuous: queue the next AO chunk (arms the task first if needed)."""
+        hold = self.device.hold_volts
+        if self.mode == RunMode.FINITE:
+            codes = self.device.check_waveform(volts, previous_volts=hold,
+                                               wraps=self.n_samples > len(volts))
+            self.device.backend.load_waveform(codes)
+            self._loaded = True
+            return
+        if not self._armed:
+            self.arm()
+        prev = None if self._last_ao is None else self._last_ao
+        codes = self.device.check_waveform(volts, previous_volts=hold if prev is None else prev)
+        self._next_write = self.device.backend.stream_write(self._next_write, codes)
+        self._last_ao = float(np.asarray(volts)[-1])
+
+    def arm(self) -> int:
+        """Arm on the start trigger; returns the counter the first sample will carry."""
+        if self.mode == RunMode.FINITE and not self._loaded:
+            raise RuntimeError("write() the AO waveform before arming a finite task")
+        self.start_counter = self.device.backend.arm(self.mode, self.n_samples, self.trigger)
+        self._next_write = self._next_read = self.start_counter
+        self._last_ao = None
+        self._armed = True
+        if self.mode == RunMode.CONTINUOUS:
+            self._grant(self.device.info.ai_buffer_samples // 2)
+        return self.start_counter
+
+    def start(self) -> None:
+        """Software trigger (a digital-edge task only arms and waits for its edge)."""
+        if not self._armed:
+            self.arm()
+        if self.trigger.source == TriggerSource.SOFTWARE:
+            self.device.backend.start()
+        self._started = True
+
+    def wait(self, timeout: float = 600.0, poll: float = 0.02) -> RunStatus:
+        """Block until a finite run is done; RunFault if the target aborted it."""
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.device.backend.status()
+            if st.state == TargetState.FAULT:
+                raise RunFault(f"run aborted by the target: {st.fault!r} after "
+                               f"{st.samples_captured} samples", st)
+            if st.state == TargetState.DONE:
+                return st
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"run not done after {timeout:g} s "
+                                   f"({st.samples_captured}/{st.n_samples} samples)")
+            time.sleep(poll)
+
+    def read(self, n_samples: int | None = None, timeout: float = 10.0):
+        """Finite: the whole capture (Capture). Continuous: available samples (StreamRead),
+        at least `n_samples` if given, waiting up to `timeout` s."""
+        if self.mode == RunMode.FINITE:
+            return self._read_finite()
+        return self._read_stream(n_samples, timeout)
+
+    def _volts(self, codes: np.ndarray) -> dict[str, np.ndarray]:
+        return {name: code_to_volts(codes[:, i], *self.device.ai_ranges[name])
+                for i, name in enumerate(self.ai_names)}
+
+    def _read_finite(self) -> Capture:
+        st = self.device.backend.status()
+        first, codes = self.device.backend.fetch(0, 0)
+        if first != st.run_start_counter or len(codes) != st.samples_captured:
+            raise SampleGapError(f"capture has {len(codes)} samples from counter {first}, "
+                                 f"target reports {st.samples_captured} from "
+                                 f"{st.run_start_counter}")
+        complete = st.state == TargetState.DONE and st.samples_captured == self.n_samples
+        return Capture(first, self._volts(codes), codes, self.sample_rate,
+                       self.latency_samples, complete)
+
+    def _grant(self, samples: int) -> None:
+        self.device.backend.grant_credit(samples)
+        self._credit_granted += samples
+
+    def _read_stream(self, n_samples: int | None, timeout: float) -> StreamRead:
+        blocks, got, backlog = [], 0, 0
+        first = self._next_read
+        deadline = time.monotonic() + timeout
+        want = 1 if n_samples is None else n_samples
+        while got < want:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            blk = self.device.backend.stream_read(min(left, 0.2))
+            if blk is None:
+                continue
+            if blk.first_counter != self._next_read:
+                raise SampleGapError(f"stream jumped from counter {self._next_read} to "
+                                     f"{blk.first_counter}")
+            self._next_read += len(blk.codes)
+            blocks.append(blk.codes)
+            got += len(blk.codes)
+            backlog = blk.ai_backlog
+            self._received += len(blk.codes)
+            # keep the target's credit topped up to half its buffer
+            outstanding = self._credit_granted - self._received
+            if outstanding < self.device.info.ai_buffer_samples // 4:
+                self._grant(self.device.info.ai_buffer_samples // 2 - outstanding)
+        codes = (np.concatenate(blocks) if blocks
+                 else np.zeros((0, len(self.ai_names)), np.int16))
+        return StreamRead(first, self._volts(codes), backlog)
+
+    def stop(self) -> RunStatus:
+        """Stop a running task; the capture so far is kept."""
+        return self.device.backend.stop()
+
+    @property
+    def fault(self) -> FaultFlags:
+        return self.device.backend.status().fault
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            st = self.device.backend.status()
+            if st.state in (TargetState.RUNNING, TargetState.ARMED):
+                self.device.backend.stop()
+        except (TargetError, ProtocolError, OSError):
+            pass  # a lost target is reported by the call that found it, not by close()
+        finally:
+            if self.device._task is self:
+                self.device._task = None
+
+    def __enter__(self) -> Task:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
