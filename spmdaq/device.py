@@ -45,9 +45,10 @@ class SampleGapError(RuntimeError):
 class RunFault(RuntimeError):
     """The target aborted the run (deflection limit, overflow, underrun, internal)."""
 
-    def __init__(self, message: str, status: RunStatus):
+    def __init__(self, message: str, status: RunStatus, error: Exception | None = None):
         super().__init__(message)
         self.status = status
+        self.error = error  # the target's own error (e.g. DeflectionLimitError), if any
 
 
 @dataclass(frozen=True)
@@ -123,6 +124,13 @@ class Device:
         volts = np.asarray(volts, dtype=np.float64)
         if volts.ndim != 1 or not len(volts) or not np.all(np.isfinite(volts)):
             raise LimitError("AO waveform must be a non-empty 1-D array of finite volts")
+        lim = self._limits
+        # checked in volts first: converting to codes would clip at full scale silently
+        outside = np.flatnonzero((volts < lim.ao_min_v) | (volts > lim.ao_max_v))
+        if outside.size:
+            i = int(outside[0])
+            raise LimitError(f"AO sample {i} ({volts[i]:.4f} V) breaks the safety limits: "
+                             f"outside [{lim.ao_min_v:g}, {lim.ao_max_v:g}] V")
         codes = volts_to_code(volts, *self.ao_range)
         played = np.concatenate([codes, codes[:1]]) if wraps else codes
         prev = None if previous_volts is None else int(volts_to_code(previous_volts,
@@ -236,6 +244,7 @@ class Task:
         self.closed = False
         self._credit_granted = 0
         self._received = 0
+        self._pending_error: RunFault | None = None
         device._task = self
 
     # ---------------------------------------------------------------- lifecycle
@@ -319,6 +328,9 @@ class Task:
         self._credit_granted += samples
 
     def _read_stream(self, n_samples: int | None, timeout: float) -> StreamRead:
+        if self._pending_error is not None:  # an abort that came after delivered data
+            err, self._pending_error = self._pending_error, None
+            raise err
         blocks, got, backlog = [], 0, 0
         first = self._next_read
         deadline = time.monotonic() + timeout
@@ -327,7 +339,15 @@ class Task:
             left = deadline - time.monotonic()
             if left <= 0:
                 break
-            blk = self.device.backend.stream_read(min(left, 0.2))
+            try:
+                blk = self.device.backend.stream_read(min(left, 0.2))
+            except ProtocolError as exc:
+                fault = RunFault(f"stream aborted by the target: {exc}",
+                                 self.device.backend.status(), exc)
+                if not blocks:
+                    raise fault from exc
+                self._pending_error = fault  # deliver what arrived first, raise next read
+                break
             if blk is None:
                 continue
             if blk.first_counter != self._next_read:

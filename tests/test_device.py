@@ -70,6 +70,9 @@ def test_host_refuses_out_of_limit_waveforms_and_sends_nothing(dev):
     before = dev.status().sample_counter
     with pytest.raises(spmdaq.LimitError, match="sample 3"):
         dev.acquire(np.array([0.0, 0.1, 0.2, 12.0]), sample_rate=50e3)
+    # beyond full scale: refused in volts, never clipped to +9.9997 V and played
+    with pytest.raises(spmdaq.LimitError, match="sample 1071 "):
+        dev.acquire(np.linspace(0, 14, 1500), sample_rate=50e3)
     dev.set_limits(Limits(-2.0, 2.0, 0.05, 8.0))
     try:
         with pytest.raises(spmdaq.LimitError, match="sample 1 .*slew"):

@@ -112,7 +112,7 @@ def contact_response(surface, k, c1, jeff, prony_a, prony_b, prony_j, prony_x, s
     return force, indent
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                cant_phi, cant_chol, prony_a, prony_b, prony_j,
                state, hyst_y, mode_x, prony_x, delay,

@@ -87,6 +87,7 @@ N_TRIGGER_LINES = 1
 SEQ_MOD = 1 << 16
 RETRACT_ON_ABORT = 1e-6  # m, stage retract after a deflection abort
 AI_NAMES = ("deflection", "zsensor")
+FREERUN_MAX_BLOCKS = 8  # a freerun stream steps up to this many queued blocks at once
 
 
 class Connection:
@@ -593,6 +594,10 @@ class TargetCore:
                     self.cond.wait(timeout if timeout is not None else 0.5)
                 if self.stop_requested:
                     return
+                if not realtime:  # no clock to keep: step what is queued, in whole blocks
+                    limit = min(self.ao_queued, FREERUN_MAX_BLOCKS * block,
+                                remaining if self.n_samples else self.ao_queued)
+                    want = max(want, limit // block * block)
                 codes = self._take_ao(want)
                 while not realtime and self.backlog + want > AI_BUFFER and not (
                         self.stop_requested):

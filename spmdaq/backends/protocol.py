@@ -116,13 +116,13 @@ class ProtocolBackend(Backend):
         self.client.request(Credit(int(samples)))
 
     def stream_read(self, timeout: float) -> StreamBlock | None:
-        self.client.raise_async()
+        """Next pushed block; pushed data always comes out before a later run abort."""
         try:
             chunk = self.client.stream.get(timeout=timeout)
         except queue.Empty:
             self.client._check_alive()
             return None
-        if chunk.codes is None:  # an async ERROR arrived
+        if chunk.codes is None:  # an async ERROR arrived after all data before it
             self.client.raise_async()
             return None
         codes = np.frombuffer(chunk.codes, np.int16).reshape(-1, self.n_ai)
