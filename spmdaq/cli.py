@@ -46,6 +46,34 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_measure(args: argparse.Namespace) -> int:
+    from spmdaq.measure import MeasureOptions, build_config, run_measurement
+    from spmdaq.measure_config import MeasureConfigError
+    from spmdaq.measure_view import MeasureView
+
+    opts = MeasureOptions(device=args.device, config=args.config, out=args.out,
+                          json=args.json, seed=args.seed, max_iterations=args.max_iterations,
+                          target_error=args.target_error)
+    try:
+        cfg, _ = build_config(opts)
+        with MeasureView(cfg["miic"]["max_iterations"]) as view:
+            out = run_measurement(opts, reporter=view)
+    except MeasureConfigError as exc:
+        print(f"spmdaq measure: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # one readable line; the record says what was kept
+        print(f"spmdaq measure: failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"spmdaq measure: the run record {args.out} keeps everything up to the "
+              "failure and is marked incomplete", file=sys.stderr)
+        return 1
+    miic = out["miic"]
+    print(f"MIIC: {miic['iterations']} iterations, in-band error "
+          f"{miic['rms_error'][-1]:.2%} ({miic['verdict']}); k = "
+          f"{out['calibration']['spring_constant']:.4g} N/m, invols = "
+          f"{out['calibration']['invols_nm_per_volt']:.4g} nm/V; record {out['record']}")
+    return 0
+
+
 def _cmd_discover(args: argparse.Namespace) -> int:
     from spmdaq.discovery import cli_discover
 
@@ -69,6 +97,17 @@ def build_parser() -> argparse.ArgumentParser:
     emu.add_argument("--advertise", action="store_true",
                      help="announce the target with zeroconf as _spmdaq._tcp.local. (127.0.0.1)")
     emu.set_defaults(func=_cmd_emulate)
+    mea = sub.add_parser("measure", help="the broadband viscoelastic measurement (MIIC, "
+                         "PDMS and sapphire); default on the embedded emulator")
+    mea.add_argument("--device", metavar="URL", help="target URL (default: emu://, freerun)")
+    mea.add_argument("--config", metavar="FILE", help="TOML: measurement and emulator tables")
+    mea.add_argument("--out", metavar="run.h5", default="run.h5", help="run record (HDF5)")
+    mea.add_argument("--json", metavar="FILE", help="write the summary as JSON")
+    mea.add_argument("--seed", type=int, help="excitation and emulator noise seed")
+    mea.add_argument("--max-iterations", type=int, dest="max_iterations")
+    mea.add_argument("--target-error", type=float, dest="target_error",
+                     help="in-band relative RMS tracking error that ends MIIC (e.g. 0.01)")
+    mea.set_defaults(func=_cmd_measure)
     disc = sub.add_parser("discover", help="list targets announced with zeroconf (127.0.0.1)")
     disc.add_argument("--timeout", type=float, default=2.0, metavar="S",
                       help="seconds to listen (default 2)")

@@ -737,6 +737,16 @@ class MiicLearner:
             mask[0] = dc_ok
         else:
             next_spec = miic_update(self._u_spec, state.spectrum, self._zd_spec, mask)
+        # Low-frequency bins whose output is too small to divide by (a weak first trial
+        # there, under the drift-inflated noise of the lowest bins) would be held forever;
+        # like DC they take the incremental step with the measured low-frequency gain.
+        trackable = nsr < nsr_threshold(self._nsr_safety)
+        low = (self._in_band & ~mask & trackable
+               & (self._frequencies <= self._dc_gain_band_hz))
+        if np.any(low):
+            next_spec[low] = self._u_spec[low] + (self._zd_spec[low] - state.spectrum[low]) / (
+                self._dc_gain)
+            mask = mask | low
         next_spec[~self._eligible] = 0.0
         next_spec[0] = next_spec[0].real
         next_u = np.fft.irfft(next_spec, n=self._n)

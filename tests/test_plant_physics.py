@@ -109,51 +109,47 @@ def test_long_time_pdms_step_reaches_relaxed_hertz(config):
 
 
 def test_force_step_on_pdms_follows_creep_compliance(config):
-    """A prescribed surface that holds the force at P0 must give h^1.5 = C1 J(t) P0."""
+    """Hold the force at P0 by prescribing the surface the continuous theory asks for; the
+    plant's contact must answer with P0, i.e. h^1.5 = C1 J(t) P0, within 1 %."""
     p = plant_params(config, "pdms")
     k = config["cantilever.spring_constant"]
     c1 = p.scalars[14]
     p0 = 0.65e-9
-    t = np.arange(1, 60_001) / FS
-    # The force rises linearly over the first sample (what the plant's integrator assumes),
-    # so the exact creep answer is J averaged over that sample.
-    ji = np.asarray(config["samples.pdms.Ji"])
-    tau = np.asarray(config["samples.pdms.tau_i"])
     dt = 1 / FS
-    j_ramp = config["samples.pdms.J0"] + (
-        ji * tau / dt * (np.exp(-(t[:, None] - dt) / tau) - np.exp(-t[:, None] / tau))).sum(-1)
-    h_theory = (c1 * j_ramp * p0) ** (2 / 3)
+    t = np.arange(1, 60_001) * dt
+    since_step = t - dt / 2  # a step between samples 0 and 1 sits half a sample in
+    h_theory = (c1 * seed_creep(config, since_step) * p0) ** (2 / 3)
     surface = np.concatenate([[0.0], p0 / k + h_theory])
     state = np.zeros(K.N_STATE)
     force, h = K.contact_response(surface, k, c1, p.scalars[15], p.prony_a, p.prony_b,
-                                  p.prony_j, np.zeros(p.prony_a.size), state)
-    np.testing.assert_allclose(force[1:], p0, rtol=1e-9)
-    since_step = t - dt / 2  # the one-sample ramp is centred half a sample after t = 0
+                                  p.prony_c, p.prony_j, np.zeros(p.prony_a.size), state)
     window = (since_step >= 1e-4) & (since_step <= 1.0)
+    np.testing.assert_allclose(force[1:][window], p0, rtol=1e-2)
     lhs = h[1:][window] ** 1.5
-    rhs = c1 * seed_creep(config, since_step[window]) * p0
+    rhs = c1 * seed_creep(config, since_step[window]) * force[1:][window]
     np.testing.assert_allclose(lhs, rhs, rtol=1e-2)
     assert h[1:][window][-1] > 1.5 * h[1:][window][0]  # it really creeps
 
 
 def test_plant_obeys_lee_radok_for_its_own_force_history(config):
-    """Full plant, AO step: h^1.5 equals C1 * integral J(t-s) dP(s) from the continuous J."""
+    """Full plant, AO step: h^1.5 equals C1 * integral J(t-s) dP(s), computed here by direct
+    quadrature with the continuous J(t), the force taken as the parabola through each sample
+    and the two before it (the plant's stated interpolation)."""
     ao = np.concatenate([np.linspace(0, 1.5, 20), np.full(20_000, 1.5)])
     r = fs.simulate(config, ao, site="pdms")
     c1 = contact_constant(config["cantilever.tip_radius"], config["samples.pdms.poisson"])
     dt = 1 / FS
-    ji = np.asarray(config["samples.pdms.Ji"])
-    tau = np.asarray(config["samples.pdms.tau_i"])
-    slope = np.diff(np.concatenate([[0.0], r.force])) / dt  # force linear over each sample
-    starts = np.arange(len(r.force)) * dt - dt
+    p = np.concatenate([[0.0, 0.0], r.force])  # P[m + 2] is the force at sample m
+    nodes, weights = np.polynomial.legendre.leggauss(8)
+    s = 0.5 * (nodes + 1)  # position inside a sample interval, 0..1
     for n in (30, 100, 1000, 5000, 19_999):
-        tn = n * dt
-        a, b = starts[: n + 1], starts[: n + 1] + dt
-        # integral over [a, b] of J(tn - s) ds, in closed form
-        integ = config["samples.pdms.J0"] * (b - a) + (
-            ji * tau * (np.exp(-(tn - b)[:, None] / tau) - np.exp(-(tn - a)[:, None] / tau))
-        ).sum(-1)
-        expected = c1 * np.sum(slope[: n + 1] * integ)
+        m = np.arange(n + 1)  # interval ending at sample m
+        d1 = p[m + 2] - p[m + 1]
+        d2 = p[m + 2] - 2 * p[m + 1] + p[m]
+        rate = (d1[:, None] + (s[None, :] - 0.5) * d2[:, None]) / dt  # dP/dt in the interval
+        t_src = (m[:, None] - 1 + s[None, :]) * dt
+        integrand = seed_creep(config, n * dt - t_src) * rate
+        expected = c1 * np.sum(integrand * (0.5 * weights) * dt)
         assert r.indentation[n] ** 1.5 == pytest.approx(expected, rel=1e-6)
 
 

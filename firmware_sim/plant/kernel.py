@@ -25,7 +25,8 @@ from firmware_sim.plant import params as P
 # Indices into the scalar state vector.
 S_CREEP, S_FREE_D, S_FREE_V, S_CONTACT, S_FORCE, S_INDENT = 0, 1, 2, 3, 4, 5
 S_DRIFT, S_STAGE_Z, S_DELAY_IDX, S_DEFLECTION, S_Z_PIEZO = 6, 7, 8, 9, 10
-N_STATE = 11
+S_FORCE_PREV = 11  # force one sample before S_FORCE
+N_STATE = 12
 
 # Indices into the block flag vector returned by the kernel.
 F_AO_CLIPPED, F_AI_CLIPPED, F_STAGE_STOP, F_CONTACT_SAMPLES = 0, 1, 2, 3
@@ -73,17 +74,22 @@ def _solve_indentation(s: float, k: float, c1: float, jeff: float, c: float,
 
 
 @njit(cache=True)
-def _contact(s, k, c1, jeff, prony_a, prony_b, prony_j, prony_x, state):
+def _contact(s, k, c1, jeff, prony_a, prony_b, prony_c, prony_j, prony_x, state):
     """One sample of the tip-sample contact for surface height s (m above the free tip).
 
-    Lee-Radok with a Prony creep compliance, the force taken linear over the sample: the
-    retardation states obey x_i' = -x_i/tau_i + P', integrated exactly. Returns
-    (force N, indentation m, in contact) and updates prony_x and the force/indentation state.
+    Lee-Radok with a Prony creep compliance. The retardation states obey
+    x_i' = -x_i/tau_i + P' and are integrated exactly for a force that is the parabola
+    through the last three samples (so exactly for a force linear between samples, too):
+    x_i <- a_i x_i + b_i (P - P1) + c_i (P - 2 P1 + P2), P1, P2 the two previous samples.
+    Returns (force N, indentation m, in contact) and updates prony_x and the force state.
     No adhesion: the force is 0 when the surface is below the (recovering) material surface.
     """
+    p1 = state[S_FORCE]
+    p2 = state[S_FORCE_PREV]
     c = 0.0  # memory part of h^1.5 / C1
     for i in range(prony_a.shape[0]):
-        c += prony_j[i] * (prony_a[i] * prony_x[i] - prony_b[i] * state[S_FORCE])
+        c += prony_j[i] * (prony_a[i] * prony_x[i] - prony_b[i] * p1
+                           + prony_c[i] * (p2 - 2.0 * p1))
     h = 0.0
     force = 0.0
     contact = False
@@ -92,7 +98,9 @@ def _contact(s, k, c1, jeff, prony_a, prony_b, prony_j, prony_x, state):
         force = k * (s - h)
         contact = True
     for i in range(prony_a.shape[0]):
-        prony_x[i] = prony_a[i] * prony_x[i] + prony_b[i] * (force - state[S_FORCE])
+        prony_x[i] = (prony_a[i] * prony_x[i] + prony_b[i] * (force - p1)
+                      + prony_c[i] * (force - 2.0 * p1 + p2))
+    state[S_FORCE_PREV] = p1
     state[S_FORCE] = force
     state[S_INDENT] = h
     state[S_CONTACT] = 1.0 if contact else 0.0
@@ -100,21 +108,22 @@ def _contact(s, k, c1, jeff, prony_a, prony_b, prony_j, prony_x, state):
 
 
 @njit(cache=True)
-def contact_response(surface, k, c1, jeff, prony_a, prony_b, prony_j, prony_x, state):
+def contact_response(surface, k, c1, jeff, prony_a, prony_b, prony_c, prony_j, prony_x,
+                     state):
     """Force (N) and indentation (m) for a prescribed surface trajectory (m), same contact
     code as the plant's; for checking the contact law in isolation."""
     n = surface.shape[0]
     force = np.empty(n)
     indent = np.empty(n)
     for i in range(n):
-        force[i], indent[i], _ = _contact(surface[i], k, c1, jeff, prony_a, prony_b, prony_j,
-                                          prony_x, state)
+        force[i], indent[i], _ = _contact(surface[i], k, c1, jeff, prony_a, prony_b, prony_c,
+                                          prony_j, prony_x, state)
     return force, indent
 
 
 @njit(cache=True, nogil=True)
 def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
-               cant_phi, cant_chol, prony_a, prony_b, prony_j,
+               cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
                state, hyst_y, mode_x, prony_x, delay,
                stage_velocity, stage_target, stop_deflection,
                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
@@ -189,8 +198,8 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
             state[S_STAGE_Z] = sz
         s = state[S_STAGE_Z] + height + z  # surface above the undeflected tip, m
 
-        force, h, contact = _contact(s, k, c1, jeff, prony_a, prony_b, prony_j, prony_x,
-                                     state)
+        force, h, contact = _contact(s, k, c1, jeff, prony_a, prony_b, prony_c, prony_j,
+                                     prony_x, state)
         if contact:
             defl = force / k
             state[S_FREE_D] = defl

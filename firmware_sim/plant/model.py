@@ -81,7 +81,7 @@ class Plant:
         self._site_params(site)
         self.site = site
         self.prony_x = np.zeros(self.params.prony_a.shape[0])
-        self.state[[K.S_FORCE, K.S_INDENT, K.S_CONTACT]] = 0.0
+        self.state[[K.S_FORCE, K.S_FORCE_PREV, K.S_INDENT, K.S_CONTACT]] = 0.0
 
     def run(self, ao: np.ndarray, *, stage_velocity: float = 0.0,
             stage_target: float = 0.0, stop_deflection: float = np.inf) -> PlantOutput:
@@ -99,7 +99,8 @@ class Plant:
         flags = np.zeros(K.N_FLAGS, np.int64)
         flags[K.F_STAGE_STOP] = -1
         K.step_block(ao, noise, p.scalars, p.hyst_r, p.hyst_w, p.mode_phi, p.mode_gamma,
-                     p.mode_weight, p.cant_phi, p.cant_chol, p.prony_a, p.prony_b, p.prony_j,
+                     p.mode_weight, p.cant_phi, p.cant_chol, p.prony_a, p.prony_b, p.prony_c,
+                     p.prony_j,
                      self.state, self.hyst_y, self.mode_x, self.prony_x, self.delay,
                      stage_velocity / self.sample_rate, stage_target, stop_deflection,
                      out.ai_codes, out.zsensor_codes, out.z_piezo, out.force, out.indentation,

@@ -133,6 +133,7 @@ class PlantParams:
     cant_chol: np.ndarray  # (2, 2) Cholesky factor of the thermal noise covariance
     prony_a: np.ndarray  # exp(-dt/tau_i)
     prony_b: np.ndarray  # tau_i (1 - a_i) / dt
+    prony_c: np.ndarray  # weight of the second difference (parabolic force over a sample)
     prony_j: np.ndarray  # Ji, 1/Pa
     sample_rate: float
     site: str
@@ -182,15 +183,18 @@ def plant_params(config: Config, site: str) -> PlantParams:
 
     mat = site_material(config, site)
     a = np.exp(-dt / mat.tau_i)
-    b = mat.tau_i * (1.0 - a) / dt
+    tau = mat.tau_i
+    b = tau * (1.0 - a) / dt
+    # (1/dt) * integral_0^dt exp(-(dt - t)/tau) (t/dt - 1/2) dt, in closed form
+    c = (tau * (1.0 - a) / 2 - tau**2 * (1.0 - a) / dt + tau * a) / dt
     s[P_SITE_HEIGHT] = mat.surface_height
     s[P_C1] = contact_constant(config["cantilever.tip_radius"], mat.poisson)
-    s[P_JEFF] = mat.J0 + float(np.sum(mat.Ji * b))
+    s[P_JEFF] = mat.J0 + float(np.sum(mat.Ji * (b + c)))
     return PlantParams(
         scalars=s, hyst_r=r, hyst_w=w,
         mode_phi=np.array(phis), mode_gamma=np.array(gammas), mode_weight=np.array(weights),
         cant_phi=cant_phi, cant_chol=cant_chol,
-        prony_a=a, prony_b=b, prony_j=mat.Ji.copy(), sample_rate=fs, site=site,
+        prony_a=a, prony_b=b, prony_c=c, prony_j=mat.Ji.copy(), sample_rate=fs, site=site,
     )
 
 

@@ -312,6 +312,9 @@ class TargetCore:
             self.staged = 0
         elif self.staging is None or len(self.staging) != msg.total_samples:
             raise OutOfRangeError("a new waveform must start at offset 0", detail=self.staged)
+        elif msg.offset > self.staged:
+            raise OutOfRangeError(f"chunk at {msg.offset} leaves a gap after the "
+                                  f"{self.staged} samples received", detail=self.staged)
         codes = np.frombuffer(msg.codes, dtype=np.int16)
         if msg.offset + len(codes) > msg.total_samples:
             raise OutOfRangeError("chunk runs past the total", detail=self.staged)

@@ -1,0 +1,585 @@
+"""Cantilever calibration numerics: thermal-noise spring constant, contact point, invols.
+
+Pure functions over numpy arrays, no I/O, SI units (m, s, Hz, K, N/m) except where a name says
+volts. See docs/calibration.md for the method, the correction factors and their sources.
+
+- `thermal_spring_constant`: Hutter & Bechhoefer (1993). Welch PSD of the free cantilever's
+  deflection, fit of a damped simple harmonic oscillator plus a white floor, analytic area of
+  the oscillator part, ``k = correction * k_B T / <d^2>``.
+- `contact_point`: baseline + onset fit on an extension curve (Hertz
+  ``d = a (z - z_c - d)^(3/2)``, power law with a fitted exponent, linear ``d = s (z - z_c)``,
+  or "auto": the better of linear and Hertz), contact z by profiling the misfit over ``z_c``.
+- `invols_from_force_curve`: deflection sensitivity (nm/V) from the in-contact slope on a hard
+  reference.
+- `force_curve_waveform`, `extension_start`: the force-curve AO waveform and where its
+  extension (re-approach) half starts in a capture.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+import scipy.signal
+from numpy.typing import ArrayLike
+
+__all__ = [
+    "BOLTZMANN",
+    "BUTT_JASCHKE_OPTICAL_LEVER",
+    "CONTACT_MODELS",
+    "ContactFit",
+    "InvolsFit",
+    "ThermalFit",
+    "contact_point",
+    "default_thermal_band",
+    "extension_start",
+    "force_curve_waveform",
+    "invols_from_force_curve",
+    "sho_mean_square",
+    "sho_psd",
+    "thermal_spring_constant",
+]
+
+#: Boltzmann constant, J/K (exact, SI 2019).
+BOLTZMANN = 1.380649e-23
+
+#: Butt & Jaschke (1995) factor for a rectangular cantilever read by an optical lever whose
+#: sensitivity comes from a static force curve, first mode only: k = 0.817 k_B T / <d*^2>.
+#: (0.971 for the first mode's true end deflection, divided by chi^2 = 1.09^2 for the slope
+#: of a free-vibration mode against the slope of a statically end-loaded beam.)
+BUTT_JASCHKE_OPTICAL_LEVER = 0.817
+
+#: Welch segments are the power of two nearest to sample_rate / THERMAL_BIN_HZ samples, i.e.
+#: bins of about this width (Hz): fine against any cantilever linewidth f0/Q of interest here.
+THERMAL_BIN_HZ = 12.0
+
+#: Whittle (maximum-likelihood) refinement: reweighted least-squares passes at most.
+WHITTLE_ITERATIONS = 8
+
+
+# --------------------------------------------------------------------------------------------
+# Thermal noise
+
+
+@dataclass(frozen=True, eq=False)
+class ThermalFit:
+    """Result of `thermal_spring_constant`.
+
+    spring_constant: N/m; resonance_hz: f0 of the fitted oscillator, Hz; quality_factor: Q;
+    white_noise_psd: fitted white floor B, m^2/Hz (one-sided); mean_square: <d^2> of the
+    oscillator part, m^2 (analytic area A pi Q / (2 f0^3)); correction: the factor applied;
+    temperature: K; freq_hz, psd: the fitted band of the one-sided Welch PSD (Hz, m^2/Hz);
+    model_psd: the fitted model on freq_hz, m^2/Hz; band: (f_lo, f_hi) in Hz;
+    n_averages: Welch segments averaged; segment_length: samples per segment.
+    """
+
+    spring_constant: float
+    resonance_hz: float
+    quality_factor: float
+    white_noise_psd: float
+    mean_square: float
+    correction: float
+    temperature: float
+    freq_hz: np.ndarray
+    psd: np.ndarray
+    model_psd: np.ndarray
+    band: tuple[float, float]
+    n_averages: int
+    segment_length: int
+
+    @property
+    def amplitude(self) -> float:
+        """A of the oscillator term A / ((f0^2 - f^2)^2 + (f f0 / Q)^2), m^2 Hz^3."""
+        return 2.0 * self.mean_square * self.resonance_hz**3 / (np.pi * self.quality_factor)
+
+
+def sho_psd(freq_hz: ArrayLike, amplitude: float, resonance_hz: float, quality_factor: float,
+            white_noise_psd: float = 0.0) -> np.ndarray:
+    """One-sided PSD (m^2/Hz) of a damped harmonic oscillator plus a white floor:
+    ``A / ((f0^2 - f^2)^2 + (f f0 / Q)^2) + B``. amplitude A in m^2 Hz^3, f in Hz."""
+    f = np.asarray(freq_hz, dtype=np.float64)
+    f0 = float(resonance_hz)
+    return amplitude / ((f0 * f0 - f * f) ** 2 + (f * f0 / quality_factor) ** 2) + white_noise_psd
+
+
+def sho_mean_square(amplitude: float, resonance_hz: float, quality_factor: float) -> float:
+    """Area of the oscillator term over 0 < f < inf: ``A pi Q / (2 f0^3)`` (m^2)."""
+    return float(amplitude * np.pi * quality_factor / (2.0 * resonance_hz**3))
+
+
+def default_thermal_band(peak_hz: float, sample_rate: float) -> tuple[float, float]:
+    """Auto fit band around a PSD peak: ``(0.3 f_peak, min(2.5 f_peak, 0.9 f_Nyquist))`` Hz."""
+    return 0.3 * peak_hz, min(2.5 * peak_hz, 0.45 * sample_rate)
+
+
+def _default_segment_length(n: int, sample_rate: float) -> int:
+    target = sample_rate / THERMAL_BIN_HZ
+    length = int(2 ** round(np.log2(max(target, 16.0))))
+    while length > n // 4 and length > 64:
+        length //= 2
+    return length
+
+
+def _smooth(x: np.ndarray, width: int) -> np.ndarray:
+    if width <= 1:
+        return x
+    return np.convolve(x, np.ones(width) / width, mode="same")
+
+
+def _peak_start(freq: np.ndarray, psd: np.ndarray) -> tuple[float, float, float]:
+    """Start values (f_peak, Q, floor) from a PSD. The peak of f^2 S(f), which for an
+    oscillator lies exactly at f0 and flattens 1/f^2 drift, found on a lightly smoothed PSD."""
+    n = len(freq)
+    smooth = _smooth(psd, max(1, min(7, n // 200 * 2 + 1)))
+    lo = max(3, n // 500)  # skip DC and the Hann main lobe around it
+    i = lo + int(np.argmax(freq[lo:] ** 2 * smooth[lo:]))
+    peak = smooth[i]
+    floor = float(np.median(smooth[-max(3, n // 20):]))
+    floor = min(floor, 0.5 * peak)
+    half = floor + 0.5 * (peak - floor)
+    left = i
+    while left > lo and smooth[left] > half:
+        left -= 1
+    right = i
+    while right < n - 1 and smooth[right] > half:
+        right += 1
+    width = freq[right] - freq[left]
+    q = freq[i] / width if width > 0 else 10.0
+    return float(freq[i]), float(np.clip(q, 0.5, 1e5)), max(floor, 0.0)
+
+
+def _fit_sho(freq: np.ndarray, psd: np.ndarray, f0: float, q: float, floor: float,
+             *, whittle: bool = True) -> tuple[float, float, float, float]:
+    """Fit (A, f0, Q, B) of `sho_psd` to psd on freq.
+
+    Stage 1: least squares on log(model) - log(psd) (equal weight to peak and wings; robust
+    from rough starts). Stage 2 (whittle=True): the Whittle maximum-likelihood estimate for
+    averaged periodogram bins, reached by iteratively reweighted least squares with residuals
+    (psd - model) / model_previous; its fixed point solves sum (psd - M) / M^2 dM/dtheta = 0,
+    the Whittle stationarity condition. The log fit alone is biased low by about 1/(2 K) for
+    K averages (E[log] of a chi^2 mean); the Whittle estimate is not.
+    """
+    scale = float(np.max(psd))
+    p = psd / scale
+    # parameters: log(P0/scale) with P0 = A / f0^4 the DC level (~ peak / Q^2), log f0,
+    # log Q, B/scale
+    x0 = np.array([np.log(1.0 / q**2), np.log(f0), np.log(q), floor / scale])
+
+    def model(x: np.ndarray) -> np.ndarray:
+        p0, fr, qq, b = np.exp(x[0]), np.exp(x[1]), np.exp(x[2]), x[3]
+        u = freq / fr
+        return p0 / ((1.0 - u * u) ** 2 + (u / qq) ** 2) + b
+
+    lower = [-np.inf, np.log(freq[0]) - 1.0, np.log(0.3), 0.0]
+    upper = [np.inf, np.log(freq[-1]) + 1.0, np.log(1e6), np.inf]
+    x0 = np.clip(x0, np.array(lower) + 1e-9, np.array(upper) - 1e-9)
+    fit = scipy.optimize.least_squares(lambda x: np.log(model(x)) - np.log(p), x0,
+                                       bounds=(lower, upper), x_scale="jac", method="trf")
+    x = fit.x
+    if whittle:
+        for _ in range(WHITTLE_ITERATIONS):
+            w = model(x)
+            fit = scipy.optimize.least_squares(lambda x, w=w: (p - model(x)) / w, x,
+                                               bounds=(lower, upper), x_scale="jac",
+                                               method="trf")
+            change = np.max(np.abs(fit.x[:3] - x[:3]))
+            x = fit.x
+            if change < 1e-9:
+                break
+    p0, fr, qq, b = np.exp(x[0]) * scale, np.exp(x[1]), np.exp(x[2]), x[3] * scale
+    return float(p0 * fr**4), float(fr), float(qq), float(b)
+
+
+def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, temperature: float,
+                            *, correction: float = 1.0,
+                            band: tuple[float, float] | None = None,
+                            segment_length: int | None = None) -> ThermalFit:
+    """Spring constant (N/m) from the thermal motion of the free cantilever.
+
+    deflection_m: deflection record in m (sensor volts x invols), tip out of contact;
+    sample_rate: S/s; temperature: K; correction: factor in ``k = correction k_B T / <d^2>``
+    (1 for a point-mass oscillator whose deflection is read directly with its static
+    sensitivity, as the emulator's; `BUTT_JASCHKE_OPTICAL_LEVER` = 0.817 for a rectangular
+    beam read by an optical lever calibrated by a force curve);
+    band: (f_lo, f_hi) Hz of the fit, default `default_thermal_band` around the PSD peak;
+    segment_length: Welch segment in samples (Hann, half overlap), default bins of ~12 Hz.
+    """
+    x = np.asarray(deflection_m, dtype=np.float64)
+    if x.ndim != 1 or x.size < 256:
+        raise ValueError("deflection_m must be a one-dimensional record of >= 256 samples")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("deflection_m contains non-finite values")
+    fs = float(sample_rate)
+    if not np.isfinite(fs) or fs <= 0:
+        raise ValueError(f"sample_rate must be > 0, got {sample_rate!r}")
+    if not np.isfinite(temperature) or temperature <= 0:
+        raise ValueError(f"temperature must be > 0 K, got {temperature!r}")
+    if not np.isfinite(correction) or correction <= 0:
+        raise ValueError(f"correction must be > 0, got {correction!r}")
+    nper = _default_segment_length(x.size, fs) if segment_length is None else int(segment_length)
+    if not 64 <= nper <= x.size:
+        raise ValueError(f"segment_length must be in 64..{x.size}, got {segment_length!r}")
+    if np.ptp(x) == 0:
+        raise ValueError("deflection_m is constant: no thermal motion to fit")
+    noverlap = nper // 2
+    freq, psd = scipy.signal.welch(x, fs=fs, window="hann", nperseg=nper, noverlap=noverlap,
+                                   detrend="constant", scaling="density")
+    n_avg = 1 + (x.size - nper) // (nper - noverlap)
+    f_peak, q0, floor0 = _peak_start(freq, psd)
+    if band is None:
+        band = default_thermal_band(f_peak, fs)
+    f_lo, f_hi = float(band[0]), float(band[1])
+    if not 0 < f_lo < f_hi <= fs / 2:
+        raise ValueError(f"band must satisfy 0 < f_lo < f_hi <= {fs / 2:g} Hz, got {band!r}")
+    sel = (freq >= f_lo) & (freq <= f_hi)
+    if np.count_nonzero(sel) < 8:
+        raise ValueError(f"band {band!r} holds fewer than 8 PSD bins; lengthen segment_length")
+    if not f_lo < f_peak < f_hi:
+        f_peak = float(freq[sel][np.argmax(psd[sel])])
+    fb, pb = freq[sel], psd[sel]
+    if np.any(pb <= 0):
+        raise ValueError("the PSD has empty bins in the band (quantised to silence?)")
+    amp, f0, q, white = _fit_sho(fb, pb, f_peak, q0, floor0)
+    mean_square = sho_mean_square(amp, f0, q)
+    k = float(correction) * BOLTZMANN * float(temperature) / mean_square
+    return ThermalFit(
+        spring_constant=k, resonance_hz=f0, quality_factor=q, white_noise_psd=white,
+        mean_square=mean_square, correction=float(correction), temperature=float(temperature),
+        freq_hz=fb, psd=pb, model_psd=sho_psd(fb, amp, f0, q, white), band=(f_lo, f_hi),
+        n_averages=int(n_avg), segment_length=nper,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Force-curve waveform
+
+
+def _smooth_ramp(n: int, corner_fraction: float) -> np.ndarray:
+    """0 -> 1 over n samples: constant velocity with raised-cosine velocity corners of
+    corner_fraction of the ramp at each end (position and velocity continuous)."""
+    tau = np.arange(n) / max(n - 1, 1)
+    c = corner_fraction
+    if c <= 0:
+        return tau
+    v = 1.0 / (1.0 - c)
+    u = np.empty(n)
+    head = tau < c
+    tail = tau > 1.0 - c
+    mid = ~(head | tail)
+    th = tau[head]
+    u[head] = v * (th / 2 - c / (2 * np.pi) * np.sin(np.pi * th / c))
+    u[mid] = v * (c / 2 + tau[mid] - c)
+    tt = 1.0 - tau[tail]
+    u[tail] = 1.0 - v * (tt / 2 - c / (2 * np.pi) * np.sin(np.pi * tt / c))
+    return u
+
+
+def force_curve_waveform(sample_rate: float, *, retract_volts: float, duration: float,
+                         corner_fraction: float = 0.1, overshoot_volts: float = 0.0
+                         ) -> np.ndarray:
+    """AO volts of one force curve: 0 V -> -retract_volts (retract: the sample moves away and
+    the tip loses contact) -> 0 V (extension: re-approach, the half to analyse).
+
+    With `overshoot_volts` > 0 the extension goes on to +overshoot_volts and a third ramp
+    returns to 0 V: piezo hysteresis makes the re-approach fall short of where the retract
+    began, so a curve meant to cross the contact point again must extend past 0 V. The ramps
+    then share `duration` in proportion to their travel (one constant speed).
+
+    Two linear ramps of duration/2 each, their velocity rounded by raised-cosine corners over
+    corner_fraction (0 .. 0.5) of each ramp at both ends, so the AO starts and ends at rest and
+    turns round smoothly. sample_rate in S/s, duration in s, retract_volts > 0 in V.
+    The extension half starts at `extension_start`.
+    """
+    fs = float(sample_rate)
+    if not np.isfinite(fs) or fs <= 0:
+        raise ValueError(f"sample_rate must be > 0, got {sample_rate!r}")
+    if not np.isfinite(retract_volts) or retract_volts <= 0:
+        raise ValueError(f"retract_volts must be > 0 V, got {retract_volts!r}")
+    if not 0 <= corner_fraction <= 0.5:
+        raise ValueError(f"corner_fraction must be in [0, 0.5], got {corner_fraction!r}")
+    n = int(round(float(duration) * fs))
+    if n < 8:
+        raise ValueError(f"duration {duration!r} s gives fewer than 8 samples")
+    if overshoot_volts > 0:
+        r, o = float(retract_volts), float(overshoot_volts)
+        travel = 2 * (r + o)
+        n1 = max(int(round(n * r / travel)), 4)
+        n2 = max(int(round(n * (r + o) / travel)), 4)
+        n3 = max(n - n1 - n2, 4)
+        down = -r * _smooth_ramp(n1 + 1, corner_fraction)
+        up = -r + (r + o) * _smooth_ramp(n2 + 1, corner_fraction)
+        back = o * (1.0 - _smooth_ramp(n3 + 1, corner_fraction))
+        return np.concatenate([down, up[1:], back[1:]]) + 0.0
+    n_down = n // 2 + 1  # the two ramps share the turnaround sample
+    down = -float(retract_volts) * _smooth_ramp(n_down, corner_fraction)
+    up = -float(retract_volts) * (1.0 - _smooth_ramp(n - n_down + 1, corner_fraction))
+    return np.concatenate([down, up[1:]]) + 0.0  # + 0.0: no negative zeros
+
+
+def extension_start(ao: ArrayLike, *, latency_samples: int = 0) -> int:
+    """Index of the first captured sample of the extension half of a force curve played as
+    `ao` (volts): the last sample at the AO minimum (the turnaround) plus latency_samples
+    (AI sample n + latency answers AO sample n). Works for an offset or padded waveform too."""
+    a = np.asarray(ao, dtype=np.float64)
+    if a.ndim != 1 or a.size == 0:
+        raise ValueError("ao must be a non-empty one-dimensional array")
+    lowest = np.flatnonzero(a == a.min())
+    return int(lowest[-1]) + int(latency_samples)
+
+
+# --------------------------------------------------------------------------------------------
+# Contact point and deflection sensitivity
+
+#: Onset models of `contact_point`: name -> exponent n of d = a x^n (None: fitted).
+CONTACT_MODELS: dict[str, float | None] = {"linear": 1.0, "hertz": 1.5, "power": None}
+
+#: Fraction of the z range at its low end taken as the first baseline guess.
+BASELINE_GUESS_FRACTION = 0.25
+
+#: Grid points of the contact-z profile before the bounded refinement.
+PROFILE_GRID = 400
+
+#: Exponent range of the "power" model.
+POWER_EXPONENT_BOUNDS = (0.8, 2.5)
+
+
+@dataclass(frozen=True, eq=False)
+class ContactFit:
+    """Result of `contact_point`.
+
+    contact_z: z (m) where the onset model leaves the baseline; model: "linear", "hertz" or
+    "power" (the one chosen by "auto"); exponent n and coefficient a of the onset
+    d - baseline = a x^n for x > 0, with x = z - contact_z (linear) or the indentation
+    z - contact_z - (d - baseline) (hertz, power); a is in (deflection unit) / m^n (for the
+    linear model in metres: the dimensionless slope, 1 on a hard sample);
+    baseline_offset (deflection unit) and baseline_slope (deflection unit / m): the
+    non-contact baseline offset + slope * z; residual_rms: rms misfit over the fit window
+    (deflection unit); n_points: points in the window; fit_range: (z_lo, z_hi) of the window
+    in m; model_rms: contact-side rms misfit of each model tried (auto), for the record.
+    """
+
+    contact_z: float
+    model: str
+    exponent: float
+    coefficient: float
+    baseline_offset: float
+    baseline_slope: float
+    residual_rms: float
+    n_points: int
+    fit_range: tuple[float, float]
+    model_rms: dict[str, float]
+
+    def baseline(self, z_m: ArrayLike) -> np.ndarray:
+        """Baseline deflection at z (m), in the deflection unit of the fit."""
+        return self.baseline_offset + self.baseline_slope * np.asarray(z_m, dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class InvolsFit:
+    """Result of `invols_from_force_curve`.
+
+    invols_nm_per_volt: deflection sensitivity, nm of deflection per volt; contact_z: m;
+    r2: coefficient of determination of the in-contact line; n_points: points in that fit;
+    slope_volts_per_nm: the fitted slope; contact: the `ContactFit` (deflection in volts).
+    """
+
+    invols_nm_per_volt: float
+    contact_z: float
+    r2: float
+    n_points: int
+    slope_volts_per_nm: float
+    contact: ContactFit
+
+
+def _onset_model(z: np.ndarray, d: np.ndarray, zc: float, n: float, a: float,
+                 corrected: bool) -> np.ndarray:
+    x = z - zc - d if corrected else z - zc
+    return a * np.where(x > 0, np.abs(x) ** n, 0.0)
+
+
+def _onset_rss(z: np.ndarray, d: np.ndarray, zc: float, n: float,
+               corrected: bool) -> tuple[float, float]:
+    """RSS and least-squares coefficient a of d = a max(x, 0)^n for a given contact z."""
+    x = z - zc - d if corrected else z - zc
+    g = np.where(x > 0, np.abs(x) ** n, 0.0)
+    gg = float(g @ g)
+    a = float(g @ d) / gg if gg > 0 else 0.0
+    r = d - a * g
+    return float(r @ r), a
+
+
+def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: bool,
+               zc_lo: float, zc_hi: float) -> tuple[float, float, float, float]:
+    """(contact z, exponent, coefficient, rss): a grid profile of the RSS over contact z
+    (and exponent when None), then a bounded refinement."""
+    grid = np.linspace(zc_lo, zc_hi, PROFILE_GRID)
+    step = grid[1] - grid[0]
+    if exponent is not None:
+        rss = np.array([_onset_rss(z, d, g, exponent, corrected)[0] for g in grid])
+        i = int(np.argmin(rss))
+        lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, PROFILE_GRID - 1)]
+        opt = scipy.optimize.minimize_scalar(
+            lambda q: _onset_rss(z, d, q, exponent, corrected)[0], bounds=(lo, hi),
+            method="bounded", options={"xatol": 1e-6 * step})
+        zc = float(opt.x) if opt.fun <= rss[i] else float(grid[i])
+        r, a = _onset_rss(z, d, zc, exponent, corrected)
+        return zc, float(exponent), a, r
+    coarse = grid[::8]
+    best = (np.inf, 0.0, 0.0)
+    for n in np.arange(POWER_EXPONENT_BOUNDS[0], POWER_EXPONENT_BOUNDS[1] + 1e-9, 0.1):
+        for g in coarse:
+            r = _onset_rss(z, d, g, n, corrected)[0]
+            if r < best[0]:
+                best = (r, g, n)
+    span = zc_hi - zc_lo
+
+    def cost(p: np.ndarray) -> float:
+        return _onset_rss(z, d, zc_lo + p[0] * span, p[1], corrected)[0]
+
+    opt = scipy.optimize.minimize(
+        cost, [(best[1] - zc_lo) / span, best[2]], method="Nelder-Mead",
+        bounds=[(0.0, 1.0), POWER_EXPONENT_BOUNDS],
+        options={"xatol": 1e-7, "fatol": 1e-9 * best[0], "maxiter": 2000})
+    p = opt.x if opt.fun <= best[0] else np.array([(best[1] - zc_lo) / span, best[2]])
+    zc, n = zc_lo + float(p[0]) * span, float(p[1])
+    r, a = _onset_rss(z, d, zc, n, corrected)
+    return zc, n, a, r
+
+
+def _baseline_fit(z: np.ndarray, d: np.ndarray, slope: bool) -> tuple[float, float, float]:
+    """(offset, slope, robust noise sigma) of the non-contact baseline."""
+    if slope:
+        b1, b0 = np.polyfit(z, d, 1)
+    else:
+        b1, b0 = 0.0, float(np.median(d))
+    res = d - (b0 + b1 * z)
+    sigma = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+    return float(b0), float(b1), sigma
+
+
+def _contact_core(z: np.ndarray, d: np.ndarray, model: str, baseline_slope: bool,
+                  fit_fraction: float, corrected: bool) -> ContactFit:
+    order = np.argsort(z, kind="stable")
+    z, d = z[order], d[order]
+    z_span = z[-1] - z[0]
+    if not z_span > 0:
+        raise ValueError("z_m does not vary: not a force curve")
+    base_sel = z <= z[0] + BASELINE_GUESS_FRACTION * z_span
+    names = ["linear", "hertz"] if model == "auto" else [model]
+    for _ in range(2):  # second pass: baseline from everything clearly before the contact
+        if np.count_nonzero(base_sel) < 10:
+            raise ValueError("fewer than 10 points before the contact to fit a baseline")
+        b0, b1, sigma = _baseline_fit(z[base_sel], d[base_sel], baseline_slope)
+        dd = d - (b0 + b1 * z)
+        rise = float(np.max(dd))
+        if not rise > 10 * sigma:
+            raise ValueError("no contact found: the deflection never rises clearly above the "
+                             "baseline noise")
+        top = fit_fraction * rise
+        below_rough = np.flatnonzero(dd <= max(top / 3, 3 * sigma))
+        if below_rough.size == 0 or below_rough[-1] + 1 >= z.size:
+            raise ValueError("cannot locate the contact (no baseline before it)")
+        i_rough = int(below_rough[-1]) + 1  # from here on the deflection stays up
+        i_top = i_rough + int(np.argmax(dd[i_rough:] >= top))
+        i_top = max(i_top, min(i_rough + 8, z.size - 1))
+        z_rough, z_top = z[i_rough], z[i_top]
+        z_lo = max(z[0], z_rough - 2 * (z_top - z_rough))
+        win = (z >= z_lo) & (z <= z_top)
+        zw, dw = z[win], dd[win]
+        fits = {}
+        for name in names:
+            corr = corrected and name != "linear"
+            fits[name] = _fit_onset(zw, dw, CONTACT_MODELS[name], corr, z_lo, z_rough)
+        # compare models on the contact side only, where they differ (same points for all)
+        z_cmp = min(f[0] for f in fits.values())
+        cmp_sel = zw >= z_cmp
+        model_rms = {}
+        for name, (c, n, a, _) in fits.items():
+            corr = corrected and name != "linear"
+            resid = dw[cmp_sel] - _onset_model(zw[cmp_sel], dw[cmp_sel], c, n, a, corr)
+            model_rms[name] = float(np.sqrt(np.mean(resid**2)))
+        chosen = min(model_rms, key=model_rms.__getitem__)
+        zc, n, a, rss = fits[chosen]
+        margin = max(0.5 * (z_top - zc), 3 * z_span / z.size)
+        base_sel = z <= zc - margin
+    return ContactFit(
+        contact_z=float(zc), model=chosen, exponent=float(n), coefficient=float(a),
+        baseline_offset=b0, baseline_slope=b1, residual_rms=float(np.sqrt(rss / zw.size)),
+        n_points=int(zw.size), fit_range=(float(z_lo), float(z_top)), model_rms=model_rms,
+    )
+
+
+def _check_curve(z_m: ArrayLike, deflection: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    z = np.asarray(z_m, dtype=np.float64)
+    d = np.asarray(deflection, dtype=np.float64)
+    if z.ndim != 1 or z.shape != d.shape:
+        raise ValueError("z_m and the deflection must be one-dimensional and of equal length")
+    if z.size < 50:
+        raise ValueError("a force curve needs at least 50 points")
+    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(d))):
+        raise ValueError("z_m or the deflection contains non-finite values")
+    return z, d
+
+
+def contact_point(z_m: ArrayLike, deflection_m: ArrayLike, *, model: str = "hertz",
+                  baseline_slope: bool = False, fit_fraction: float = 0.3) -> ContactFit:
+    """Contact z of an extension (approach) curve.
+
+    z_m: piezo displacement in m measured by the z sensor, increasing towards the sample;
+    deflection_m: cantilever deflection in m (AI volts x invols), same length. Only the
+    extension half: the points are taken as a (z, d) scatter, sorted by z; at least the
+    lowest quarter of the z range must be out of contact (the first baseline guess).
+
+    Baseline: offset (and, with baseline_slope=True, a linear slope in z) fitted to the
+    non-contact part. Onset, with x the indentation z - z_c - (d - baseline) for "hertz"
+    (d - baseline = a x^(3/2), exact kinematics of an elastic sphere against a flat
+    while the cantilever is linear) and "power" (exponent fitted in 0.8 .. 2.5: better for
+    viscoelastic samples, whose onset at finite speed is sub-Hertzian), and
+    x = z - z_c for "linear" (hard sample: d - baseline = s (z - z_c), s = 1 on sapphire);
+    "auto" fits "linear" and "hertz" and keeps the one with the smaller rms misfit on the
+    contact side. The fit window runs from below the contact up to where the deflection has
+    risen by fit_fraction of its total rise above the baseline; z_c comes from profiling the
+    least-squares misfit over z_c (the other parameters are linear given z_c).
+    """
+    z, d = _check_curve(z_m, deflection_m)
+    if model not in (*CONTACT_MODELS, "auto"):
+        raise ValueError(f"model must be one of {[*CONTACT_MODELS, 'auto']}, got {model!r}")
+    if not 0 < fit_fraction <= 1:
+        raise ValueError(f"fit_fraction must be in (0, 1], got {fit_fraction!r}")
+    return _contact_core(z, d, model, baseline_slope, float(fit_fraction), corrected=True)
+
+
+def invols_from_force_curve(z_m: ArrayLike, deflection_volts: ArrayLike, *,
+                            fit_fraction: tuple[float, float] = (0.2, 0.9),
+                            baseline_slope: bool = False) -> InvolsFit:
+    """Deflection sensitivity (nm/V) from the extension curve on a hard reference (sapphire).
+
+    z_m: z-sensor displacement in m, increasing towards the sample; deflection_volts: the
+    deflection AI channel in V. On a hard sample the deflection in contact equals the z
+    displacement, so invols = 1 / slope of deflection volts against z in nm, fitted on the
+    in-contact points whose deflection above the baseline lies between fit_fraction[0] and
+    fit_fraction[1] of its total rise. The contact comes from `contact_point` with the
+    linear model (unit-free, so run on volts).
+    """
+    z, v = _check_curve(z_m, deflection_volts)
+    lo, hi = (float(f) for f in fit_fraction)
+    if not 0 <= lo < hi <= 1:
+        raise ValueError(f"fit_fraction must satisfy 0 <= lo < hi <= 1, got {fit_fraction!r}")
+    contact = _contact_core(z, v, "linear", baseline_slope, 0.3, corrected=False)
+    dv = v - contact.baseline(z)
+    after = z > contact.contact_z
+    rise = float(np.max(dv[after]))
+    sel = after & (dv >= lo * rise) & (dv <= hi * rise)
+    if np.count_nonzero(sel) < 10:
+        raise ValueError("fewer than 10 in-contact points in the fit_fraction range")
+    zn = z[sel] * 1e9
+    slope, intercept = np.polyfit(zn, dv[sel], 1)
+    resid = dv[sel] - (slope * zn + intercept)
+    ss_tot = float(np.sum((dv[sel] - dv[sel].mean()) ** 2))
+    r2 = 1.0 - float(resid @ resid) / ss_tot if ss_tot > 0 else 0.0
+    if not slope > 0:
+        raise ValueError("the in-contact deflection does not rise with z")
+    return InvolsFit(invols_nm_per_volt=float(1.0 / slope), contact_z=contact.contact_z,
+                     r2=r2, n_points=int(np.count_nonzero(sel)),
+                     slope_volts_per_nm=float(slope), contact=contact)

@@ -1,0 +1,147 @@
+"""Configuration of a measurement (`spmdaq measure --config FILE`).
+
+One TOML file may hold both the measurement tables below and the emulator's tables
+(`daq`, `piezo`, `cantilever`, `samples`, `stage`, `noise`, `engine`, see
+`spmdaq emulate --print-config`); the emulator tables apply only to the embedded emulator.
+Units are SI unless a key says otherwise.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+EMULATOR_TABLES = ("daq", "piezo", "cantilever", "samples", "stage", "noise", "engine")
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "measure": {
+        "sample_rate": 50e3,  # S/s
+        "normal_load": 10e-9,  # m of deflection: approach setpoint and mean of z_d
+        "seed": 0,  # excitation and emulator noise
+        "ao_min": -10.0,  # V, host safety limits on the piezo drive
+        "ao_max": 10.0,
+        "ao_slew": 1.0,  # V/sample
+        "deflection_max": 8.0,  # V, tip-crash limit (aborts the run in the target)
+    },
+    "excitation": {
+        "cutoff_hz": 4500.0,
+        "duration": 6.0,  # s per copy
+        "rms": 2e-9,  # m of deflection
+        "copies": 3,
+        "preroll": 0.05,  # s, smooth ramp from the held AO value into the drive
+    },
+    "miic": {
+        "max_iterations": 10,
+        "target_error": 0.01,  # in-band relative RMS error
+        "probe_rms": 0.01,  # V, broadband probe that chooses alpha
+    },
+    "calibration": {
+        "skip": False,  # use the configured values below instead of calibrating
+        "spring_constant": 0.065,  # N/m, used when skipped
+        "invols_nm_per_volt": 85.0,  # used when skipped
+        "z_sensor_nm_per_volt": 100.0,  # factory calibration of the z position sensor
+        "temperature": 295.0,  # K
+        "thermal_duration": 30.0,  # s of free-cantilever thermal noise (k to ~0.6 % rms)
+        "thermal_correction": 1.0,  # 1 for a point-mass cantilever (the emulator)
+        "force_curve_retract_volts": 4.0,
+        "force_curve_overshoot_volts": 1.0,  # extend past 0 V: hysteresis shortens the return
+        "force_curve_duration": 0.4,  # s for the whole retract-and-extend curve
+    },
+    "approach": {
+        "max_travel": 25e-6,  # m of coarse z travel
+        "retract_distance": 2e-6,  # m
+        "timeout": 60.0,  # s
+    },
+    "analysis": {
+        "band_hz": [1.0, 4500.0],  # Hz, usable band of the complex compliance
+        "prony_terms": 4,
+        "tip_radius": 57e-9,  # m, from imaging a probe calibration sample
+        "poisson": 0.5,  # of the soft sample (PDMS)
+    },
+}
+
+_POSITIVE = {"measure.sample_rate", "measure.normal_load", "excitation.cutoff_hz",
+             "excitation.duration", "excitation.rms", "miic.probe_rms",
+             "calibration.spring_constant", "calibration.invols_nm_per_volt",
+             "calibration.z_sensor_nm_per_volt", "calibration.temperature",
+             "calibration.thermal_duration", "calibration.thermal_correction",
+             "calibration.force_curve_retract_volts", "calibration.force_curve_overshoot_volts",
+             "calibration.force_curve_duration",
+             "approach.max_travel", "analysis.tip_radius", "approach.retract_distance",
+             "approach.timeout",
+             "measure.ao_slew", "measure.deflection_max", "miic.target_error"}
+
+
+class MeasureConfigError(ValueError):
+    """A measurement configuration key is unknown or has a bad value (the key is named)."""
+
+
+def _check(table: str, key: str, value: Any, default: Any) -> Any:
+    name = f"{table}.{key}"
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise MeasureConfigError(f"config key '{name}' = {value!r}: must be true or false")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise MeasureConfigError(f"config key '{name}' = {value!r}: must be an integer >= 0")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
+                value):
+            raise MeasureConfigError(f"config key '{name}' = {value!r}: must be a number")
+        if name in _POSITIVE and value <= 0:
+            raise MeasureConfigError(f"config key '{name}' = {value!r}: must be > 0")
+        return float(value)
+    if isinstance(default, list):
+        if not isinstance(value, list) or len(value) != len(default) or not all(
+                isinstance(x, int | float) and not isinstance(x, bool) for x in value):
+            raise MeasureConfigError(f"config key '{name}' = {value!r}: must be a list of "
+                                     f"{len(default)} numbers")
+        return [float(x) for x in value]
+    return value
+
+
+def parse_measure_config(tables: Mapping[str, Any]) -> tuple[dict[str, dict[str, Any]],
+                                                              dict[str, Any]]:
+    """Split a TOML document into (measurement config with defaults, emulator overrides)."""
+    measure = copy.deepcopy(DEFAULTS)
+    emulator: dict[str, Any] = {}
+    for table, content in tables.items():
+        if table in EMULATOR_TABLES:
+            emulator[table] = content
+            continue
+        if table not in DEFAULTS or not isinstance(content, Mapping):
+            raise MeasureConfigError(f"unknown config table '{table}'")
+        for key, value in content.items():
+            if key not in DEFAULTS[table]:
+                raise MeasureConfigError(f"unknown config key '{table}.{key}'")
+            measure[table][key] = _check(table, key, value, DEFAULTS[table][key])
+    ex = measure["excitation"]
+    if ex["copies"] < 3:
+        raise MeasureConfigError("config key 'excitation.copies' must be >= 3 (the first "
+                                 "copy absorbs transients, two steady copies estimate noise)")
+    if ex["cutoff_hz"] >= measure["measure"]["sample_rate"] / 2:
+        raise MeasureConfigError("config key 'excitation.cutoff_hz' must be below Nyquist")
+    lo, hi = measure["analysis"]["band_hz"]
+    if not 0 < lo < hi:
+        raise MeasureConfigError("config key 'analysis.band_hz' must be [lo, hi] with 0 < lo < hi")
+    return measure, emulator
+
+
+def load_measure_config(path: str | Path | None = None) -> tuple[dict[str, dict[str, Any]],
+                                                                 dict[str, Any]]:
+    """Defaults, or the defaults overridden by the TOML file at `path`."""
+    if path is None:
+        return parse_measure_config({})
+    try:
+        tables = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise MeasureConfigError(f"cannot read config file {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise MeasureConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+    return parse_measure_config(tables)

@@ -1,0 +1,306 @@
+"""The seed paper's broadband measurement as a plan (no I/O: it yields `Msg`s).
+
+calibrate (sapphire force curve -> deflection sensitivity; free thermal noise -> spring
+constant) -> approach PDMS to the normal load, force curve -> MIIC: probe, then triggered
+finite runs of the cascaded record until the tracking error is small -> play the converged
+drive on PDMS -> park the drive at 0 V, retract -> stage to sapphire -> approach to the same
+normal load, force curve -> play the same drive -> park, retract.
+
+Every run is a finite, target-triggered run counted in samples, so the same seed gives the
+same record.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from spmdaq import calibration as cal
+from spmdaq.miic import (
+    MiicLearner,
+    Step,
+    choose_alpha,
+    estimate_frequency_response,
+)
+from spmdaq.plans.msg import Plan, msg
+from spmdaq.signals import band_limited_white_noise, design_excitation
+
+BOTH = ("deflection", "zsensor")
+TAIL = 16  # samples of periodic continuation after the last copy (covers the latency)
+
+
+class MeasurementError(RuntimeError):
+    """The measurement cannot go on (lost contact, approach failed, MIIC diverged, ...)."""
+
+
+@dataclass
+class Calibration:
+    """Spring constant (N/m) and deflection sensitivity (nm/V), and where they came from."""
+
+    spring_constant: float
+    invols_nm_per_volt: float
+    source: str  # "calibrated" or "configured"
+    thermal: Any = None
+    invols_fit: Any = None
+
+    @property
+    def invols(self) -> float:
+        """Deflection sensitivity in m/V."""
+        return self.invols_nm_per_volt * 1e-9
+
+
+@dataclass
+class ForceCurve:
+    site: str
+    ao: np.ndarray  # V
+    z: np.ndarray  # m, z sensor
+    deflection_volts: np.ndarray  # V
+    extend_start: int  # index where the extension (re-approach) begins
+    extend_stop: int  # index where it ends (the most extended point)
+
+    @property
+    def extension(self) -> slice:
+        return slice(self.extend_start, self.extend_stop)
+
+
+@dataclass
+class MeasurementResult:
+    calibration: Calibration
+    excitation: Any
+    miic_steps: list[Step] = field(default_factory=list)
+    miic_verdict: str = ""
+    drive: np.ndarray | None = None  # V, one copy of the converged drive
+    force_curves: dict[str, ForceCurve] = field(default_factory=dict)
+    captures: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    layout: dict[str, int] = field(default_factory=dict)  # preroll, copy_length, copies, ...
+
+
+def ramp(start: float, end: float, n: int) -> np.ndarray:
+    """Raised-cosine ramp of n samples from `start` to `end` (V), both ends with zero slope."""
+    if n <= 0:
+        return np.zeros(0)
+    s = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, n + 1) / n)
+    return start + (end - start) * s
+
+
+def trial_waveform(u_copy: np.ndarray, copies: int, hold: float, preroll: int) -> np.ndarray:
+    """AO volts of one trial: ramp from `hold` to u[0], `copies` copies, a short tail."""
+    return np.concatenate([ramp(hold, u_copy[0], preroll), np.tile(u_copy, copies),
+                           u_copy[:TAIL]])
+
+
+def copies_of(deflection_volts: np.ndarray, *, preroll: int, copy_length: int, copies: int,
+              latency: int) -> np.ndarray:
+    """The AI samples that answer the copies of a trial (AI n answers AO n - latency)."""
+    start = preroll + latency
+    out = deflection_volts[start:start + copies * copy_length]
+    if len(out) != copies * copy_length:
+        raise MeasurementError("capture is shorter than the trial it answers")
+    return out
+
+
+def _params(cfg: dict) -> dict[str, Any]:
+    m, ex = cfg["measure"], cfg["excitation"]
+    fs = m["sample_rate"]
+    return {"fs": fs, "preroll": int(round(ex["preroll"] * fs)), "copies": ex["copies"],
+            "normal_load": m["normal_load"], "seed": m["seed"]}
+
+
+def force_curve(site: str, cfg: dict, latency: int) -> Plan:
+    """Retract the sample with the piezo past contact and extend back to the setpoint."""
+    c = cfg["calibration"]
+    fs = cfg["measure"]["sample_rate"]
+    ao = cal.force_curve_waveform(fs, retract_volts=c["force_curve_retract_volts"],
+                                  duration=c["force_curve_duration"],
+                                  overshoot_volts=c["force_curve_overshoot_volts"])
+    extend_start = cal.extension_start(ao, latency_samples=latency)
+    extend_stop = int(np.argmax(ao)) + latency
+    capture = yield msg("run", ao, BOTH)
+    z = capture.volts["zsensor"] * c["z_sensor_nm_per_volt"] * 1e-9
+    return ForceCurve(site, ao, z, capture.volts["deflection"], extend_start, extend_stop)
+
+
+def approach(site: str, cfg: dict, latency: int, group: str | None = None) -> Plan:
+    """Coarse approach on `site` to the normal-load setpoint, then a force curve, recorded
+    under `group` (default approach/<site>)."""
+    group = group or f"approach/{site}"
+    a = cfg["approach"]
+    reached = yield msg("approach", cfg["measure"]["normal_load"], a["max_travel"])
+    if not reached:
+        raise MeasurementError(f"approach on {site} did not reach the "
+                               f"{cfg['measure']['normal_load'] * 1e9:g} nm setpoint within "
+                               f"{a['max_travel'] * 1e6:g} um of travel")
+    curve = yield from force_curve(site, cfg, latency)
+    yield msg("record", f"{group}/force_curve", {"ao": curve.ao, "z": curve.z,
+                                "deflection": curve.deflection_volts},
+              attrs={"extend_start": curve.extend_start, "extend_stop": curve.extend_stop,
+                     "site": site},
+              units={"ao": "V", "z": "m", "deflection": "V"})
+    yield msg("checkpoint", group.replace("/", "_"))
+    return curve
+
+
+def calibrate(cfg: dict, latency: int) -> Plan:
+    """Deflection sensitivity on sapphire, then the thermal-noise spring constant."""
+    c = cfg["calibration"]
+    if c["skip"]:
+        result = Calibration(c["spring_constant"], c["invols_nm_per_volt"], "configured")
+        yield msg("record", "calibration", {}, attrs={
+            "source": "configured", "spring_constant": result.spring_constant,
+            "invols_nm_per_volt": result.invols_nm_per_volt})
+        return result
+    yield msg("progress", "step", "calibration: deflection sensitivity on sapphire")
+    yield msg("move_to", "sapphire")
+    curve = yield from approach("sapphire", cfg, latency, group="calibration/sapphire")
+    ext = curve.extension
+    inv = cal.invols_from_force_curve(curve.z[ext], curve.deflection_volts[ext])
+    yield msg("retract", cfg["approach"]["retract_distance"])
+    yield msg("progress", "step", "calibration: thermal noise of the free cantilever")
+    fs = cfg["measure"]["sample_rate"]
+    n = int(round(c["thermal_duration"] * fs))
+    capture = yield msg("run", np.zeros(n), ("deflection",))
+    d = capture.volts["deflection"] * inv.invols_nm_per_volt * 1e-9
+    thermal = cal.thermal_spring_constant(d, fs, c["temperature"],
+                                          correction=c["thermal_correction"])
+    result = Calibration(thermal.spring_constant, inv.invols_nm_per_volt, "calibrated",
+                         thermal, inv)
+    yield msg("record", "calibration/thermal",
+              {"deflection": capture.volts["deflection"], "freq": thermal.freq_hz,
+               "psd": thermal.psd},
+              attrs={"spring_constant": thermal.spring_constant,
+                     "resonance_hz": thermal.resonance_hz,
+                     "quality_factor": thermal.quality_factor,
+                     "correction": thermal.correction, "temperature": c["temperature"]},
+              units={"deflection": "V", "freq": "Hz", "psd": "m^2/Hz"})
+    yield msg("record", "calibration", {}, attrs={
+        "source": "calibrated", "spring_constant": result.spring_constant,
+        "invols_nm_per_volt": result.invols_nm_per_volt,
+        "invols_r2": getattr(inv, "r2", float("nan"))})
+    yield msg("checkpoint", "calibration")
+    yield msg("move_to", "pdms")
+    return result
+
+
+def park(hold: float, cfg: dict) -> Plan:
+    """Ramp the drive from `hold` to 0 V (the approach reference)."""
+    n = max(int(round(cfg["excitation"]["preroll"] * cfg["measure"]["sample_rate"])), 2)
+    yield msg("run", ramp(hold, 0.0, n), ("deflection",))
+
+
+def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int) -> Plan:
+    """MIIC on the current site: probe, then iterate Eq. 1 until converged."""
+    p = _params(cfg)
+    ex, mi = cfg["excitation"], cfg["miic"]
+    exc = design_excitation(sample_rate=p["fs"], duration=ex["duration"],
+                            cutoff_hz=ex["cutoff_hz"], rms=ex["rms"],
+                            normal_load=p["normal_load"], copies=p["copies"], seed=p["seed"])
+    result.excitation = exc
+    zd = exc.copy
+    L = len(zd)
+    layout = {"preroll": p["preroll"], "copy_length": L, "copies": p["copies"],
+              "latency": latency, "tail": TAIL}
+    result.layout = layout
+
+    def measure(u: np.ndarray, hold: float):
+        capture = yield msg("run", trial_waveform(u, p["copies"], hold, p["preroll"]),
+                            ("deflection",))
+        volts = copies_of(capture.volts["deflection"], preroll=p["preroll"], copy_length=L,
+                          copies=p["copies"], latency=latency)
+        z = volts * calib.invols
+        if z[L:].min() <= 0:
+            raise MeasurementError(
+                f"the tip lost contact during a trial (minimum deflection "
+                f"{z[L:].min() * 1e9:.2f} nm): raise measure.normal_load or lower "
+                "excitation.rms")
+        return z
+
+    yield msg("progress", "step", "MIIC: probing the scanner with broadband noise")
+    probe = band_limited_white_noise(L, p["fs"], ex["cutoff_hz"], mi["probe_rms"],
+                                     p["seed"] + 1)
+    z_probe = yield from measure(probe, 0.0)
+    response = estimate_frequency_response(probe, z_probe, copies=p["copies"],
+                                           sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"])
+    choice = choose_alpha(response, zd)
+    yield msg("record", "miic/probe", {"drive": probe, "response": z_probe},
+              attrs={"alpha": choice.alpha, "dc_input": choice.dc_input,
+                     "dc_gain": choice.dc_gain, "peak_gain": choice.peak_gain},
+              units={"drive": "V", "response": "m"})
+    lim = cfg["measure"]
+    learner = MiicLearner(zd, sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"],
+                          alpha=choice.alpha, dc_input=choice.dc_input,
+                          dc_gain=choice.dc_gain, ao_limits=(lim["ao_min"], lim["ao_max"]),
+                          copies=p["copies"], target_error=mi["target_error"],
+                          max_iterations=mi["max_iterations"])
+    u = learner.first_input()
+    hold = probe[TAIL - 1]
+    verdict = "iteration_limit"
+    while True:
+        z = yield from measure(u, hold)
+        hold = u[TAIL - 1]
+        try:
+            step = learner.update(z)
+        except ValueError as exc_:
+            verdict = "ao_limit"
+            yield msg("progress", "warning", f"MIIC stopped: {exc_}")
+            break
+        result.miic_steps.append(step)
+        m = step.metrics
+        yield msg("record", f"miic/iteration_{step.iteration:03d}",
+                  {"drive": u, "response": z},
+                  attrs={"rms_error": m.in_band, "rms_error_full_band": m.full_band,
+                         "max_error": m.max_error, "dc_error": m.dc_error,
+                         "verdict": str(step.verdict), "updated_bins":
+                         int(step.update_mask.sum())},
+                  units={"drive": "V", "response": "m"})
+        yield msg("progress", "miic", step)
+        yield msg("checkpoint", f"miic_{step.iteration:03d}")
+        if step.done:
+            verdict = str(step.verdict)
+            break
+        u = step.next_input
+    result.miic_verdict = verdict
+    result.drive = learner.best_input
+    if verdict == "diverging":
+        yield msg("progress", "warning", "MIIC error grew twice in a row; using the best "
+                  "drive so far")
+    return hold
+
+
+def play(site: str, cfg: dict, result: MeasurementResult) -> Plan:
+    """Play the converged drive from 0 V on `site` and keep both AI channels."""
+    lay = result.layout
+    ao = trial_waveform(result.drive, lay["copies"], 0.0, lay["preroll"])
+    capture = yield msg("run", ao, BOTH)
+    arrays = {"ao": ao, "deflection": capture.volts["deflection"],
+              "zsensor": capture.volts["zsensor"]}
+    result.captures[site] = arrays
+    yield msg("record", f"capture/{site}", arrays, attrs={**lay, "site": site,
+                                                         "first_counter": capture.first_counter},
+              units={"ao": "V", "deflection": "V", "zsensor": "V"})
+    yield msg("checkpoint", f"capture_{site}")
+    yield from park(ao[-1], cfg)
+
+
+def broadband_measurement(cfg: dict) -> Plan:
+    """The whole sequence; returns a MeasurementResult."""
+    yield msg("reset", cfg["measure"]["seed"])
+    info = yield msg("identify")
+    latency = info.latency_samples
+    calib = yield from calibrate(cfg, latency)
+    result = MeasurementResult(calib, None)
+    yield msg("progress", "step", "approach on PDMS")
+    result.force_curves["pdms"] = yield from approach("pdms", cfg, latency)
+    hold = yield from learn(cfg, calib, result, latency)
+    yield from park(hold, cfg)
+    yield msg("progress", "step", "playing the converged drive on PDMS")
+    yield from play("pdms", cfg, result)
+    yield msg("retract", cfg["approach"]["retract_distance"])
+    yield msg("progress", "step", "stage to the sapphire reference")
+    yield msg("move_to", "sapphire")
+    result.force_curves["sapphire"] = yield from approach("sapphire", cfg, latency)
+    yield msg("progress", "step", "playing the same drive on sapphire")
+    yield from play("sapphire", cfg, result)
+    yield msg("retract", cfg["approach"]["retract_distance"])
+    return result

@@ -1,0 +1,109 @@
+"""Carry a plan's messages out on a device, keeping a run record.
+
+The runner is the only place where a plan meets hardware: `run_plan(plan, device, record)`
+sends each `Msg` to the device, its stage or the record, and feeds the result back into the
+plan. Progress messages go to an optional `reporter(kind, payload)` (the CLI's rich tables,
+the console's view). An exception anywhere leaves the record marked incomplete.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from spmdaq.plans.msg import Msg, Plan
+
+Reporter = Callable[[str, Any], None]
+
+
+class PlanRunner:
+    """Executes plan messages on `device` (a `spmdaq.Device`) and `record` (a RunRecord)."""
+
+    def __init__(self, device, record=None, *, sample_rate: float = 50e3,
+                 reporter: Reporter | None = None, stage_timeout: float = 60.0,
+                 should_stop: Callable[[], bool] | None = None):
+        self.device = device
+        self.record = record
+        self.sample_rate = sample_rate
+        self.reporter = reporter or (lambda kind, payload: None)
+        self.stage_timeout = stage_timeout
+        self.should_stop = should_stop
+        self.timing: list[dict[str, float]] = []
+
+    def run(self, plan: Plan) -> Any:
+        reply: Any = None
+        try:
+            while True:
+                if self.should_stop is not None and self.should_stop():
+                    plan.throw(KeyboardInterrupt("stopped by the operator"))
+                message = plan.send(reply)
+                reply = self.execute(message)
+        except StopIteration as done:
+            self._write_timing()
+            return done.value
+
+    def execute(self, m: Msg) -> Any:
+        handler = getattr(self, f"_do_{m.command}", None)
+        if handler is None:
+            raise ValueError(f"plan sent an unknown command {m.command!r}")
+        return handler(*m.args, **m.kwargs)
+
+    # ---------------------------------------------------------------- device
+
+    def _do_reset(self, seed: int) -> None:
+        self.device.reset(seed)
+
+    def _do_identify(self):
+        return self.device.info
+
+    def _do_status(self):
+        return self.device.status()
+
+    def _do_run(self, ao: np.ndarray, channels=("deflection",)):
+        capture = self.device.acquire(ao, sample_rate=self.sample_rate, ai_channels=channels)
+        st = self.device.status()
+        self.timing.append({"first_counter": capture.first_counter, "samples": len(capture),
+                            "tet_min": st.tet_min, "tet_mean": st.tet_mean,
+                            "tet_max": st.tet_max, "overruns": st.overruns})
+        return capture
+
+    # ---------------------------------------------------------------- stage
+
+    def _do_approach(self, setpoint: float, max_travel: float) -> bool:
+        return self.device.stage.approach(setpoint, max_travel, timeout=self.stage_timeout)
+
+    def _do_retract(self, distance: float) -> None:
+        self.device.stage.retract(distance, timeout=self.stage_timeout)
+
+    def _do_move_to(self, site: str) -> None:
+        self.device.stage.move_to(site, timeout=self.stage_timeout)
+
+    # ---------------------------------------------------------------- record and progress
+
+    def _do_record(self, group: str, arrays: dict, attrs: dict | None = None,
+                   units: dict | None = None) -> None:
+        if self.record is not None:
+            self.record.write_arrays(group, arrays, attrs=attrs, units=units)
+
+    def _do_checkpoint(self, step: str, info: dict | None = None) -> None:
+        if self.record is not None:
+            self.record.complete_step(step, info)
+
+    def _do_progress(self, kind: str, payload: Any) -> None:
+        self.reporter(kind, payload)
+
+    def _write_timing(self) -> None:
+        if self.record is None or not self.timing:
+            return
+        keys = self.timing[0].keys()
+        self.record.write_arrays("timing", {k: np.array([t[k] for t in self.timing])
+                                            for k in keys},
+                                 units={"tet_min": "s", "tet_mean": "s", "tet_max": "s",
+                                        "first_counter": "samples", "samples": "samples"})
+
+
+def run_plan(plan: Plan, device, record=None, **kwargs) -> Any:
+    """Run `plan` on `device`, recording into `record`; returns the plan's result."""
+    return PlanRunner(device, record, **kwargs).run(plan)

@@ -1,0 +1,75 @@
+"""`spmdaq measure` end to end on the embedded emulator: MIIC, calibration, analysis."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from spmdaq.record import open_record
+
+
+def run_measure(tmp_path, config_text: str = "", *args: str) -> dict:
+    cfg = tmp_path / "plant.toml"
+    cfg.write_text(config_text)
+    out = tmp_path / "out.json"
+    proc = subprocess.run([sys.executable, "-m", "spmdaq", "measure", "--config", str(cfg),
+                           "--out", str(tmp_path / "run.h5"), "--json", str(out), *args],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(out.read_text())
+
+
+def creep(j0, ji, tau, t):
+    return j0 + (np.asarray(ji) * np.exp(-np.asarray(t)[:, None] / np.asarray(tau))).sum(1)
+
+
+def check_material(result: dict, j0: float, ji: list, tau: list, tol: float) -> None:
+    t = np.array(result["creep"]["t"])
+    assert t[0] == pytest.approx(1 / 4500) and t[-1] == pytest.approx(6.0)
+    err = np.abs(np.array(result["creep"]["J"]) / creep(j0, ji, tau, t) - 1)
+    assert err.max() < tol, f"creep compliance off by {err.max():.2%}"
+    assert result["moduli"]["instantaneous"] == pytest.approx(1 / (j0 + sum(ji)), rel=tol)
+    assert result["moduli"]["relaxed"] == pytest.approx(1 / j0, rel=tol)
+
+
+def test_default_measurement_meets_the_seed(tmp_path):
+    r = run_measure(tmp_path)
+    miic = r["miic"]
+    errors = miic["rms_error"]
+    assert miic["converged"] and errors[-1] <= 0.01 and miic["iterations"] <= 11
+    assert min(errors[:6]) <= 0.04  # 4 % within 5 iterations (trials u_0..u_5)
+    assert len(miic["rms_error_full_band"]) == len(miic["max_error"]) == len(errors)
+    assert r["calibration"]["spring_constant"] == pytest.approx(0.065, rel=0.05)
+    assert r["calibration"]["invols_nm_per_volt"] == pytest.approx(85.0, rel=0.05)
+    check_material(r, 9.11e-6, [-2.08e-6, -1.53e-6, -1.51e-6, -2.37e-6],
+                   [25.28e-3, 2.90e-3, 0.47e-3, 0.05e-3], 0.03)
+    assert r["band_hz"] == [1.0, 4500.0]
+    rec = open_record(r["record"])
+    assert rec.complete
+    assert "capture_pdms" in rec.steps and "capture_sapphire" in rec.steps
+    cap = rec["capture/pdms"]
+    assert len(cap["deflection"]) == len(rec["capture/sapphire"]["deflection"])
+
+
+OTHER = """
+[piezo]
+resonance_hz = 2600.0
+damping_ratio = 0.05
+hysteresis_width = 0.15
+[samples.pdms]
+J0 = 5.0e-6
+Ji = [-1.5e-6, -2.0e-6]
+tau_i = [10.0e-3, 0.3e-3]
+[excitation]
+duration = 2.0
+"""
+
+
+def test_other_scanner_and_material(tmp_path):
+    r = run_measure(tmp_path, OTHER, "--seed", "4")
+    assert r["miic"]["converged"] and r["miic"]["rms_error"][-1] <= 0.01
+    check_material(r, 5.0e-6, [-1.5e-6, -2.0e-6], [10.0e-3, 0.3e-3], 0.03)
