@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.optimize
-import scipy.signal
 from numpy.typing import ArrayLike
 
 __all__ = [
@@ -223,6 +222,8 @@ def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, tempera
     if np.ptp(x) == 0:
         raise ValueError("deflection_m is constant: no thermal motion to fit")
     noverlap = nper // 2
+    import scipy.signal  # imported here: ~1 s, and only the thermal fit needs it
+
     freq, psd = scipy.signal.welch(x, fs=fs, window="hann", nperseg=nper, noverlap=noverlap,
                                    detrend="constant", scaling="density")
     n_avg = 1 + (x.size - nper) // (nper - noverlap)

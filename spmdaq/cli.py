@@ -74,6 +74,45 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from spmdaq.analysis.pipeline import analyze_record
+
+    try:
+        out = analyze_record(args.record)
+    except (OSError, KeyError, ValueError) as exc:
+        print(f"spmdaq analyze: {args.record}: {exc}", file=sys.stderr)
+        return 1
+    prony = out["prony"]
+    table = Table(title=f"Prony series of {args.record}")
+    for col in ("term", "J (1/Pa)", "+/-", "tau (s)", "+/-"):
+        table.add_column(col, justify="right")
+    table.add_row("J0", f"{prony['J0']:.4e}", f"{prony['J0_std']:.1e}", "", "")
+    for i, (j, dj, t, dt) in enumerate(zip(prony["Ji"], prony["Ji_std"], prony["tau_i"],
+                                           prony["tau_std"], strict=True), 1):
+        table.add_row(f"J{i}", f"{j:.4e}", f"{dj:.1e}", f"{t:.4e}", f"{dt:.1e}")
+    console = Console()
+    console.print(table)
+    m = out["moduli"]
+    console.print(f"instantaneous modulus 1/J(0) = {m['instantaneous'] / 1e3:.1f} kPa, "
+                  f"relaxed modulus 1/J0 = {m['relaxed'] / 1e3:.1f} kPa, band "
+                  f"{out['band_hz'][0]:g}..{out['band_hz'][1]:g} Hz")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from spmdaq.plots import cli_plot
+
+    return cli_plot(args.record, args.out)
+
+
 def _cmd_discover(args: argparse.Namespace) -> int:
     from spmdaq.discovery import cli_discover
 
@@ -108,6 +147,14 @@ def build_parser() -> argparse.ArgumentParser:
     mea.add_argument("--target-error", type=float, dest="target_error",
                      help="in-band relative RMS tracking error that ends MIIC (e.g. 0.01)")
     mea.set_defaults(func=_cmd_measure)
+    ana = sub.add_parser("analyze", help="re-analyse a stored run record offline")
+    ana.add_argument("record", metavar="run.h5")
+    ana.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    ana.set_defaults(func=_cmd_analyze)
+    plo = sub.add_parser("plot", help="figures of a run record (the seed's Figs. 2-4 and more)")
+    plo.add_argument("record", metavar="run.h5")
+    plo.add_argument("--out", metavar="DIR", default="figures", help="output directory")
+    plo.set_defaults(func=_cmd_plot)
     disc = sub.add_parser("discover", help="list targets announced with zeroconf (127.0.0.1)")
     disc.add_argument("--timeout", type=float, default=2.0, metavar="S",
                       help="seconds to listen (default 2)")

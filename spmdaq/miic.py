@@ -474,6 +474,26 @@ class Step:
         return self.verdict is not Verdict.CONTINUE
 
 
+def _neighbourhood_gain(u_spec: np.ndarray, z_spec: np.ndarray, noise: np.ndarray,
+                        width: int, thr: float) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares gain sum(z u*) / sum(|u|^2) over `width` neighbouring bins, and where
+    the neighbourhood's output noise is below `thr` of its output (both per bin)."""
+    kernel = np.ones(max(int(width), 1) * 2 + 1)
+
+    def window(x: np.ndarray) -> np.ndarray:
+        return np.convolve(x, kernel, mode="same")
+
+    cross = window((z_spec * np.conj(u_spec)).real) + 1j * window(
+        (z_spec * np.conj(u_spec)).imag)
+    power = window(np.abs(u_spec) ** 2)
+    out_power = window(np.abs(z_spec) ** 2)
+    noise_power = window(np.abs(noise) ** 2)
+    ok = (power > 0) & (noise_power < thr**2 * out_power)
+    gain = np.where(ok, cross / np.where(power > 0, power, 1.0), 1.0)
+    ok &= np.abs(gain) > 0
+    return gain, ok
+
+
 class MiicLearner:
     """Pure MIIC state machine (no I/O): propose an input, digest the measured response.
 
@@ -737,16 +757,31 @@ class MiicLearner:
             mask[0] = dc_ok
         else:
             next_spec = miic_update(self._u_spec, state.spectrum, self._zd_spec, mask)
-        # Low-frequency bins whose output is too small to divide by (a weak first trial
-        # there, under the drift-inflated noise of the lowest bins) would be held forever;
-        # like DC they take the incremental step with the measured low-frequency gain.
-        trackable = nsr < nsr_threshold(self._nsr_safety)
-        low = (self._in_band & ~mask & trackable
-               & (self._frequencies <= self._dc_gain_band_hz))
+        # Bins whose own output is too noisy to divide by (typically a weak first trial
+        # there) would be held forever. Eq. 1 is u + (z_d - z) / G with G = z / u; for these
+        # bins G is taken as the least-squares gain over the neighbouring bins, whose noise
+        # averages out, when that neighbourhood's output clears the Eq. 2 threshold.
+        thr = nsr_threshold(self._nsr_safety)
+        held = self._in_band & ~mask & (nsr < thr)
+        # the lowest bins (drift-inflated noise) step with the measured DC gain, like DC
+        low = held & (self._frequencies <= self._dc_gain_band_hz)
         if np.any(low):
             next_spec[low] = self._u_spec[low] + (self._zd_spec[low] - state.spectrum[low]) / (
                 self._dc_gain)
             mask = mask | low
+            held &= ~low
+        if np.any(held):
+            gain, snr_ok = _neighbourhood_gain(self._u_spec, state.spectrum, state.noise,
+                                               self._smoothing, thr)
+            # ...and only where the bin's own output agrees with that gain within its noise
+            # (a true notch of the plant stays held).
+            predicted = gain * self._u_spec
+            agrees = np.abs(state.spectrum - predicted) <= np.maximum(
+                3.0 * state.noise, 0.5 * np.abs(predicted))
+            use = held & snr_ok & agrees
+            next_spec[use] = self._u_spec[use] + (self._zd_spec[use] - state.spectrum[use]) / (
+                gain[use])
+            mask = mask | use
         next_spec[~self._eligible] = 0.0
         next_spec[0] = next_spec[0].real
         next_u = np.fft.irfft(next_spec, n=self._n)

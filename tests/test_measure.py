@@ -53,6 +53,15 @@ def test_default_measurement_meets_the_seed(tmp_path):
     assert "capture_pdms" in rec.steps and "capture_sapphire" in rec.steps
     cap = rec["capture/pdms"]
     assert len(cap["deflection"]) == len(rec["capture/sapphire"]["deflection"])
+    # offline re-analysis of the stored record gives the same answer
+    again = tmp_path / "again.json"
+    proc = subprocess.run([sys.executable, "-m", "spmdaq", "analyze", r["record"], "--json",
+                           str(again)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "J0" in proc.stdout and "instantaneous modulus" in proc.stdout
+    offline = json.loads(again.read_text())
+    for key in ("J0", "Ji", "tau_i"):
+        np.testing.assert_allclose(offline["prony"][key], r["prony"][key], rtol=1e-9)
 
 
 OTHER = """
@@ -73,3 +82,10 @@ def test_other_scanner_and_material(tmp_path):
     r = run_measure(tmp_path, OTHER, "--seed", "4")
     assert r["miic"]["converged"] and r["miic"]["rms_error"][-1] <= 0.01
     check_material(r, 5.0e-6, [-1.5e-6, -2.0e-6], [10.0e-3, 0.3e-3], 0.03)
+
+
+def test_three_times_the_sensor_noise(tmp_path):
+    r = run_measure(tmp_path, "[noise]\ndeflection_rms = 6e-11\n", "--seed", "2")
+    assert r["miic"]["rms_error"][-1] <= 0.02
+    check_material(r, 9.11e-6, [-2.08e-6, -1.53e-6, -1.51e-6, -2.37e-6],
+                   [25.28e-3, 2.90e-3, 0.47e-3, 0.05e-3], 0.08)

@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -153,6 +152,8 @@ def estimate_complex_compliance(
     common = dict(
         fs=sample_rate, window="hann", nperseg=nperseg, noverlap=noverlap, detrend="constant"
     )
+    import scipy.signal  # imported here: it costs ~1 s, and the periodic path needs none
+
     freq, s_pp = scipy.signal.welch(p, **common)
     _, s_qq = scipy.signal.welch(q, **common)
     _, s_pq = scipy.signal.csd(p, q, **common)  # conj(P) * Q averaged

@@ -16,6 +16,7 @@ from spmdaq.analysis.prony_fit import PronyFit, coherence_weights, fit_prony
 CREEP_T_MIN = 1 / 4500.0  # s: the upper bound of the measured band (seed, Fig. 4)
 CREEP_T_MAX = 6.0  # s: one copy of the record
 CREEP_POINTS = 200
+FIT_BANDS = 400  # log-spaced bands the spectrum is averaged into for the Prony fit
 
 
 @dataclass
@@ -63,6 +64,25 @@ class AnalysisResult:
         }
 
 
+def log_bands(freq: np.ndarray, j: np.ndarray, weights: np.ndarray,
+              n_bands: int = FIT_BANDS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted averages of the spectrum in log-spaced bands, for the fit.
+
+    A 6 s copy gives ~27 000 bins between 1 Hz and 4.5 kHz, crowded at high frequency; J*
+    is smooth on the scale of a band (~1 % in frequency), so averaging loses nothing and
+    gives every decade the same say in the fit. Returns (freq Hz, J, summed weights).
+    """
+    edges = np.geomspace(freq[0], freq[-1] * (1 + 1e-12), n_bands + 1)
+    idx = np.clip(np.searchsorted(edges, freq, side="right") - 1, 0, n_bands - 1)
+    w = np.where(np.isfinite(weights), weights, 0.0) + 1e-300
+    wsum = np.bincount(idx, w, n_bands)
+    used = np.bincount(idx, minlength=n_bands) > 0
+    f_avg = np.bincount(idx, w * freq, n_bands)[used] / wsum[used]
+    j_avg = (np.bincount(idx, w * j.real, n_bands)[used]
+             + 1j * np.bincount(idx, w * j.imag, n_bands)[used]) / wsum[used]
+    return f_avg, j_avg, wsum[used]
+
+
 def analyze(inp: AnalysisInputs) -> AnalysisResult:
     """Indentation -> complex compliance (periodic cross-spectral average over the steady
     copies) -> Prony fit weighted by coherence -> creep compliance and moduli."""
@@ -83,8 +103,9 @@ def analyze(inp: AnalysisInputs) -> AnalysisResult:
     spectrum = estimate_complex_compliance_periodic(
         ind.force, ind.indentation, fs, L, inp.tip_radius, inp.poisson, band=inp.band_hz)
     weights = coherence_weights(spectrum.coherence, spectrum.n_averages)
-    fit = fit_prony(spectrum.freq_hz, spectrum.J, n_terms=inp.prony_terms,
-                    weights=weights if np.all(np.isfinite(weights)) else None)
+    f_fit, j_fit, w_fit = log_bands(spectrum.freq_hz, spectrum.J, weights)
+    fit = fit_prony(f_fit, j_fit, n_terms=inp.prony_terms,
+                    weights=w_fit if np.all(np.isfinite(w_fit)) and np.any(w_fit) else None)
     t = np.geomspace(CREEP_T_MIN, CREEP_T_MAX, CREEP_POINTS)
     return AnalysisResult(ind, spectrum, fit, t, fit.series.creep_compliance(t))
 
@@ -106,6 +127,43 @@ def inputs_from_result(result, cfg: dict) -> AnalysisInputs:
                           lay["preroll"] + lay["latency"], cal.spring_constant,
                           a["tip_radius"], a["poisson"], tuple(a["band_hz"]),
                           a["prony_terms"], d, z, ao, curves)
+
+
+def inputs_from_record(reader) -> AnalysisInputs:
+    """Inputs from a stored run record (`spmdaq.record.open_record`)."""
+    cfg = reader.config["measurement"]
+    calib = reader["calibration"].attrs
+    invols = float(calib["invols_nm_per_volt"]) * 1e-9
+    zscale = cfg["calibration"]["z_sensor_nm_per_volt"] * 1e-9
+    d, z, ao, curves = {}, {}, {}, {}
+    lay = None
+    for site in ("pdms", "sapphire"):
+        group = f"capture/{site}"
+        if group not in reader:
+            raise ValueError(f"the record has no {group}: the measurement did not get that "
+                             "far (see its step log)")
+        cap = reader[group]
+        lay = cap.attrs
+        d[site] = cap["deflection"] * invols
+        z[site] = cap["zsensor"] * zscale
+        ao[site] = cap["ao"]
+        fc = reader[f"approach/{site}/force_curve"]
+        ext = slice(int(fc.attrs["extend_start"]), int(fc.attrs["extend_stop"]))
+        curves[site] = (fc["z"][ext], fc["deflection"][ext] * invols)
+    a = cfg["analysis"]
+    return AnalysisInputs(cfg["measure"]["sample_rate"], int(lay["copy_length"]),
+                          int(lay["copies"]), int(lay["preroll"]) + int(lay["latency"]),
+                          float(calib["spring_constant"]), a["tip_radius"], a["poisson"],
+                          tuple(a["band_hz"]), a["prony_terms"], d, z, ao, curves)
+
+
+def analyze_record(path) -> dict[str, Any]:
+    """`spmdaq analyze`: re-analyse a stored record offline (the record is not changed)."""
+    from spmdaq.record import open_record
+
+    with open_record(path) as reader:
+        inputs = inputs_from_record(reader)
+    return analyze(inputs).as_json()
 
 
 def record_analysis(record, res: AnalysisResult) -> None:
