@@ -130,8 +130,9 @@ class EngineTask:
         engine.timing.add(tet, over)
         engine.timing_total.add(tet, over)
         self.k += 1
-        if len(ao):
-            engine.hold_volts = float(ao[-1])
+        stepped = len(out.ai_codes)
+        if stepped:
+            engine.hold_volts = float(ao[stepped - 1])
         return out
 
 

@@ -33,6 +33,7 @@ OP_MOVE_TO_SITE = 0x02
 OP_RETRACT = 0x03
 OP_APPROACH = 0x04
 OP_CLEAR_FAULT = 0x05
+OP_TRIGGER = 0x06  # set the controller's TTL output (wired to the DAQ trigger input)
 # reply types (byte 0 of a reply frame)
 REPLY_ACK = 0x80
 REPLY_DONE = 0x81
@@ -64,7 +65,8 @@ FAULT_ENCODER = 0x22
 FAULT_OVERTEMPERATURE = 0x23
 
 APPROACH_TRAVEL_UNIT = 100e-9  # m per count of the approach's uint16 max-travel field
-_LENGTHS = {OP_STATUS: 2, OP_MOVE_TO_SITE: 3, OP_RETRACT: 6, OP_APPROACH: 8, OP_CLEAR_FAULT: 2}
+_LENGTHS = {OP_STATUS: 2, OP_MOVE_TO_SITE: 3, OP_RETRACT: 6, OP_APPROACH: 8, OP_CLEAR_FAULT: 2,
+            OP_TRIGGER: 4}
 
 
 class StageBackend(Protocol):
@@ -188,6 +190,8 @@ class StageNode:
             self._reply_status(seq)
         elif op == OP_CLEAR_FAULT:
             self._clear_fault(seq)
+        elif op == OP_TRIGGER:
+            self._trigger(seq, data[2], data[3])
         else:
             self._start_motion(op, seq, data[2:])
 
@@ -281,6 +285,20 @@ class StageNode:
                      | (FLAG_FAULT if fault else 0))
         self._reply(REPLY_STATUS, seq, struct.pack("<BBi", site << 4 | flags, fault,
                                                    _nm(stage_z)))
+
+    def _trigger(self, seq: int, line: int, level: int) -> None:
+        set_line = getattr(self.backend, "set_trigger_line", None)
+        if set_line is None or level > 1:
+            self._reply_fault(seq, OP_TRIGGER, FAULT_BAD_ARGUMENT if level > 1
+                              else FAULT_UNKNOWN_COMMAND)
+            return
+        try:
+            set_line(line, bool(level))
+        except Exception:
+            log.exception("stage trigger output failed")
+            self._reply_fault(seq, OP_TRIGGER, FAULT_BACKEND)
+            return
+        self._reply(REPLY_ACK, seq, bytes([OP_TRIGGER]))
 
     def _clear_fault(self, seq: int) -> None:
         with self._lock:

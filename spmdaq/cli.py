@@ -113,6 +113,12 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return cli_plot(args.record, args.out)
 
 
+def _cmd_console(args: argparse.Namespace) -> int:
+    from spmdaq.console.app import main as console_main
+
+    return console_main(args.device)
+
+
 def _cmd_discover(args: argparse.Namespace) -> int:
     from spmdaq.discovery import cli_discover
 
@@ -155,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     plo.add_argument("record", metavar="run.h5")
     plo.add_argument("--out", metavar="DIR", default="figures", help="output directory")
     plo.set_defaults(func=_cmd_plot)
+    con = sub.add_parser("console", help="the bench console (rich terminal UI)")
+    con.add_argument("--device", metavar="URL",
+                     help="target URL (default: discover targets, or the embedded emulator)")
+    con.set_defaults(func=_cmd_console)
     disc = sub.add_parser("discover", help="list targets announced with zeroconf (127.0.0.1)")
     disc.add_argument("--timeout", type=float, default=2.0, metavar="S",
                       help="seconds to listen (default 2)")

@@ -98,14 +98,22 @@ def summary(result: MeasurementResult, record_path: str | None) -> dict[str, Any
 
 
 def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None] | None = None,
-                    should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
-    """Run the whole measurement; returns the summary (also written to opts.json)."""
+                    should_stop: Callable[[], bool] | None = None,
+                    device=None) -> dict[str, Any]:
+    """Run the whole measurement; returns the summary (also written to opts.json).
+
+    With `device` (an open spmdaq.Device) the run uses it and leaves it open; otherwise it
+    opens opts.device or the embedded emulator and closes it at the end.
+    """
     from spmdaq import __version__
     from spmdaq.record import RunRecord
 
     cfg, emulator = build_config(opts)
     explicit = _explicit_keys(opts.config)
-    dev, emu_config = open_device(opts, cfg, emulator, explicit)
+    if device is not None:
+        dev, emu_config, owned = device, None, False
+    else:
+        (dev, emu_config), owned = open_device(opts, cfg, emulator, explicit), True
     started = time.time()
     try:
         m = cfg["measure"]
@@ -132,7 +140,8 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
             record.write_json("results", "summary", out)
             record.finalize()
     finally:
-        dev.close()
+        if owned:
+            dev.close()
     if opts.json:
         Path(opts.json).write_text(json.dumps(out, indent=2, default=_json_default))
     return out

@@ -42,6 +42,7 @@ OP_MOVE_TO_SITE = 0x02
 OP_RETRACT = 0x03
 OP_APPROACH = 0x04
 OP_CLEAR_FAULT = 0x05
+OP_TRIGGER = 0x06
 REPLY_ACK = 0x80
 REPLY_DONE = 0x81
 REPLY_STATUS = 0x82
@@ -68,7 +69,7 @@ FAULT_MESSAGES = {
     0x23: "over-temperature",
 }
 _OP_NAMES = {OP_STATUS: "status", OP_MOVE_TO_SITE: "move to site", OP_RETRACT: "retract",
-             OP_APPROACH: "approach", OP_CLEAR_FAULT: "clear fault"}
+             OP_APPROACH: "approach", OP_CLEAR_FAULT: "clear fault", OP_TRIGGER: "trigger"}
 _POLL = 0.05  # s, receiver wake-up period (bounds close() and link-loss detection)
 
 
@@ -313,6 +314,19 @@ class Stage:
     def clear_fault(self, timeout: float = 1.0) -> None:
         """Clear a latched fault. Raises StageFault if the fault persists."""
         self._transact(OP_CLEAR_FAULT, b"", timeout=timeout, expect=REPLY_ACK)
+
+    def set_trigger(self, level: bool, line: int = 0, timeout: float = 1.0) -> None:
+        """Set the controller's TTL output `line` (wired to the DAQ's digital trigger input
+        of the same number): a low-to-high change is a rising edge for a task armed on it."""
+        if not 0 <= line <= 255:
+            raise StageArgumentError(f"trigger line {line} outside 0..255")
+        self._transact(OP_TRIGGER, bytes([line, 1 if level else 0]), timeout=timeout,
+                       expect=REPLY_ACK)
+
+    def pulse_trigger(self, line: int = 0, timeout: float = 1.0) -> None:
+        """A rising then a falling edge on TTL output `line`."""
+        self.set_trigger(True, line, timeout)
+        self.set_trigger(False, line, timeout)
 
     def close(self) -> None:
         """Stop the receiver and shut the bus down. Idempotent; pending calls get StageError."""

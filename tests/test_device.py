@@ -144,3 +144,19 @@ def test_a_target_that_dies_mid_run_raises_within_the_timeout(emulated):
             assert time.monotonic() - t < 10
         finally:
             dev.close()
+
+
+def test_digital_edge_trigger_from_the_stage_controller_ttl(dev):
+    dev.reset(0)
+    ao = np.linspace(0.0, 0.2, 5000)
+    with dev.task(sample_rate=50e3, n_samples=len(ao), trigger="digital_edge",
+                  trigger_line=0) as task:
+        task.write(ao)
+        task.start()  # arms only: the run waits for the edge
+        time.sleep(0.2)
+        assert dev.status().state.name == "ARMED"
+        dev.stage.set_trigger(True, line=0)  # rising edge on the DAQ's trigger input 0
+        task.wait(30)
+        cap = task.read()
+        dev.stage.set_trigger(False, line=0)
+    assert cap.complete and len(cap) == len(ao) and cap.first_counter == task.start_counter

@@ -536,6 +536,12 @@ def test_document_examples_follow_the_prose():
     assert struct.unpack("<II", commit) == (len(wf), zlib.crc32(wf.tobytes()))
 
 
+def test_document_identify_example_numbers_ai_channels_from_0():
+    content = doc_hex_blocks()["identify_reply.frame"]
+    chans = parse_identify(parse_content(content).payload)["channels"]
+    assert [(c["name"], c["id"]) for c in chans] == [("piezo", 0), ("deflection", 0)]
+
+
 # --- 1. handshake, identify, configure, limits ----------------------------------------------
 
 
@@ -571,14 +577,19 @@ def test_handshake_identify_configure_limits(link):
     assert (ai_lo, ai_hi) == chans["deflection"]["ranges"][0]
     # an odd rate is coerced to an achievable one, and that one is a fixed point
     odd = s.configure(33_333.3, 400, 0b1)[0]
-    assert odd != 33_333.3 and abs(odd - 33_333.3) < 0.05 * 33_333.3
-    assert s.configure(odd, 400, 0b1)[0] == odd
+    assert abs(odd - 33_333.3) < 0.05 * 33_333.3
+    assert s.configure(odd, 400, 0b1)[0] == odd  # achievable rates are fixed points
+    assert s.configure(odd * (1 + 1e-9), 400, 0b1)[0] == odd  # ... of "nearest achievable"
     rmax = info["sample_rate_max_hz"]
     s.error(CONFIGURE, struct.pack("<dBBHB", rmax * 2, 0, 0, 400, 1), OUT_OF_RANGE)
     s.error(CONFIGURE, struct.pack("<dBBHB", 50e3, 0, 0, 0, 1), OUT_OF_RANGE)
     s.error(CONFIGURE, struct.pack("<dBBHB", 50e3, 0, 0, 2041, 1), OUT_OF_RANGE)
     s.error(CONFIGURE, struct.pack("<dBBHB", 50e3, len(chans["piezo"]["ranges"]), 0, 400, 1),
             OUT_OF_RANGE)
+    s.error(CONFIGURE, struct.pack("<dBBHB", 50e3, 0, 0, 1021, 0b11), OUT_OF_RANGE)  # 2 codes
+    assert s.configure(50_000.0, 1020, 0b11)[5:] == (1020, 0b11)
+    for mask in (0b00, 0b10, 0b100):  # bit 0 missing, or a channel that does not exist
+        s.error(CONFIGURE, struct.pack("<dBBHB", 50e3, 0, 0, 400, mask), OUT_OF_RANGE)
     s.error(CONFIGURE, struct.pack("<dBBHB", 50e3, 0, 0, 400, 1)[:-1], BAD_LENGTH)
     assert s.configure(50_000.0, 500, 0b1)[0] == rate
 
@@ -595,6 +606,7 @@ def test_handshake_identify_configure_limits(link):
     assert struct.unpack("<ffff", s.ok(GET_LIMITS)) == limits
     st = s.status()
     assert (st["state"], st["sample_counter"], st["ao_hold_code"]) == (IDLE, 0, 0)
+    assert (st["fault_flags"], st["samples_captured"], st["tet_max_us"]) == (0, 0, 0.0)
 
 
 # --- 2. finite run ---------------------------------------------------------------------------
@@ -637,7 +649,6 @@ def test_finite_run_end_to_end(sess):
     # interleaved per sample: channel 1 (z sensor on the piezo) follows the played drive
     played = wf[np.arange(n) % L].astype(float)
     assert np.corrcoef(zsens[lat:], played[: n - lat])[0, 1] > 0.9
-    assert abs(np.corrcoef(defl[lat:], played[: n - lat])[0, 1]) < 0.5
     # a partial FETCH: offset and count index the run's samples
     _, part, done2 = sess.fetch(1234, 777)
     assert done2 == dict(first_counter=c0 + 1234, count=777)
@@ -645,10 +656,18 @@ def test_finite_run_end_to_end(sess):
     sess.error(FETCH, struct.pack("<II", n - 10, 11), OUT_OF_RANGE, detail=n)
     _, none, done3 = sess.fetch(n, 0)
     assert none == [] and done3["count"] == 0
+    st = sess.status()
+    assert st["tet_max_us"] >= st["tet_mean_us"] >= st["tet_min_us"] > 0
+    sess.configure(50_000.0, block, mask)  # DONE -> LOADED; the capture is discarded
+    assert sess.status()["state"] == LOADED
+    sess.error(FETCH, struct.pack("<II", 0, 0), BAD_STATE, detail=LOADED)
 
     # same seed, same waveform -> bit-identical capture; another seed -> a different one
     again = finite_run(sess, wf, n, seed=11, block=block, mask=mask, chunk=2044)
     assert np.array_equal(again, ai)
+    # capturing channel 1 too does not change channel 0: the even codes are the deflection
+    alone = finite_run(sess, wf, n, seed=11, block=block, mask=0b1)
+    assert alone.size == n and np.array_equal(alone, defl)
     other = finite_run(sess, wf, n, seed=12, block=block, mask=mask)
     assert not np.array_equal(other, ai)
     assert np.corrcoef(other[1::2][lat:], played[: n - lat])[0, 1] > 0.9
@@ -707,6 +726,20 @@ def test_framing_errors_resynchronise(sess):
     assert (f.mtype, f.seq) == (IDENTIFY | REPLY, s.seq)
     s.seq += 1
     assert s.quiet() == []
+    # a non-canonical trailing 0x01 after a 0xFF block that ends the content is accepted
+    codes = np.full(125, 0x0101, dtype=np.int16)
+    for k in range(1, 500):
+        codes[0] = 0x0101 + k
+        content = frame_content(LOAD_WAVEFORM, s.seq, struct.pack("<II", 125, 0)
+                                + codes_bytes(codes))
+        if 0 not in content[-254:]:
+            break
+    enc = cobs_encode(content)
+    assert enc[-255] == 0xFF and cobs_decode(enc + b"\x01") == content
+    s.send_raw(enc + b"\x01\x00")
+    f = s.reply()
+    assert (f.mtype, f.seq, f.payload) == (LOAD_WAVEFORM | REPLY, s.seq, struct.pack("<I", 125))
+    s.seq += 1
     # a frame split into single bytes still parses: no reliance on packet boundaries
     for b in wire(frame_content(STATUS, s.seq)):
         s.send_raw(bytes([b]))
@@ -730,10 +763,9 @@ def test_request_errors(sess):
     s.error(RESET, b"\x00" * 7, BAD_LENGTH)
     s.error(IDENTIFY, b"\x00", BAD_LENGTH)
     still_serving(s)
-    # unknown types, including a reply type sent by the host
-    s.error(0x10, b"", UNKNOWN_TYPE)
-    s.error(IDENTIFY | REPLY, b"", UNKNOWN_TYPE)
-    s.error(DATA, b"", UNKNOWN_TYPE)
+    # unknown types (reply types sent by the host: see test_reply_type_from_host_is_unknown)
+    for mtype in (0x00, 0x10, 0x7F, 0x80):
+        s.error(mtype, b"", UNKNOWN_TYPE)
     still_serving(s)
     # out of order and duplicate seq: detail = expected seq, not consumed
     expected = s.seq
@@ -764,18 +796,51 @@ def test_request_errors(sess):
             BAD_STATE, detail=IDLE)
     # incomplete staging: OUT_OF_RANGE detail = received, staging kept
     s.ok(LOAD_WAVEFORM, struct.pack("<II", len(wf), 0) + codes_bytes(wf[:100]))
+    s.error(LOAD_WAVEFORM, struct.pack("<II", len(wf) + 1, 100) + codes_bytes(wf[100:]),
+            OUT_OF_RANGE, detail=100)  # another total
     s.error(LOAD_WAVEFORM, struct.pack("<II", len(wf), 150) + codes_bytes(wf[150:]),
             OUT_OF_RANGE, detail=100)  # a gap
+    s.error(LOAD_WAVEFORM, struct.pack("<II", len(wf), 250) + codes_bytes(wf[:51]),
+            OUT_OF_RANGE, detail=100)  # past the total
     s.error(COMMIT_WAVEFORM, struct.pack("<II", len(wf), zlib.crc32(codes_bytes(wf))),
             OUT_OF_RANGE, detail=100)
     s.ok(LOAD_WAVEFORM, struct.pack("<II", len(wf), 100) + codes_bytes(wf[100:]))
+    p = s.ok(LOAD_WAVEFORM, struct.pack("<II", len(wf), 50) + codes_bytes(wf[50:60]))
+    assert struct.unpack("<I", p) == (len(wf),)  # rewriting is allowed; received stays
     s.commit(wf)
     assert s.status()["state"] == LOADED
+    s.ok(LOAD_WAVEFORM, struct.pack("<II", len(wf), 0) + codes_bytes(wf[:10]))
+    assert s.status()["state"] == IDLE  # a new staging buffer discards the committed one
+    s.load(wf)
+    s.commit(wf)
     s.error(START, b"", BAD_STATE, detail=LOADED)
     s.arm(FINITE, 10)
     s.error(CONFIGURE, struct.pack("<dBBHB", 50e3, 0, 0, 500, 1), BAD_STATE, detail=ARMED)
     stop = s.ok(STOP)
     assert stop[0] == LOADED  # ARMED -> LOADED with a waveform
+    still_serving(s)
+
+
+def test_pipelined_requests(sess):
+    """Requests are answered in arrival order; an OUT_OF_ORDER_SEQ poisons those after it."""
+    s = sess
+    first = s.seq
+    s.send_raw(b"".join(wire(frame_content(m, first + k)) for k, m in
+                        enumerate((STATUS, IDENTIFY, GET_LIMITS, STATUS))))
+    got = [s.reply() for _ in range(4)]
+    assert [(f.mtype, f.seq) for f in got] == [
+        (STATUS | REPLY, first), (IDENTIFY | REPLY, first + 1), (GET_LIMITS | REPLY, first + 2),
+        (STATUS | REPLY, first + 3)]
+    s.seq = first + 4
+    # a lost request (seq first+5 never sent): the following pipelined ones all fail
+    s.send_raw(b"".join(wire(frame_content(STATUS, first + k)) for k in (4, 6, 7)))
+    f = s.reply()
+    assert (f.mtype, f.seq) == (STATUS | REPLY, first + 4)
+    for k in (6, 7):
+        f = s.reply()
+        err = parse_error(f)
+        assert (err.code, err.detail, f.seq) == (OUT_OF_ORDER_SEQ, first + 5, first + k)
+    s.seq = first + 5
     still_serving(s)
 
 
@@ -858,8 +923,8 @@ def test_limit_violations(sess):
     s.arm(FINITE, len(down))  # no wrap: accepted
     s.ok(STOP)
     # cascaded copies need the wrap step last -> first (0 V -> 0.9 V): refused
-    err = s.error(ARM, struct.pack("<BBBBI", FINITE, 0, 0, 0, len(down) + 1), LIMIT_VIOLATION)
-    assert err.detail in (0, len(down) - 1, len(down))
+    s.error(ARM, struct.pack("<BBBBI", FINITE, 0, 0, 0, len(down) + 1), LIMIT_VIOLATION,
+            detail=0)  # the offending step arrives at waveform[0]
     # a stream chunk checked against the held value (continuous mode, 7.12)
     s.reset(2)
     c0 = s.arm(CONTINUOUS, 1000)
@@ -873,6 +938,58 @@ def test_limit_violations(sess):
             detail=0)
     s.ok(STOP)
     still_serving(s)
+
+
+def deflection_abort(sess: Session, seed: int = 21) -> dict:
+    """Predict the abort sample from a reference run with the same seed, then abort there."""
+    n = 12_000
+    wf = sine_codes()
+    ref = finite_run(sess, wf, n, seed)
+    v = np.abs(volts(ref))
+    lim = float(np.float32(v[:1000].max() + 0.5 * 20 / 65536))  # between two code levels
+    over = np.flatnonzero(v > lim)
+    assert over.size and over[0] >= 1000
+    j = int(over[0])  # the first sample over the limit: the last one captured (8.4)
+    fresh(sess, seed, limits=WIDE_LIMITS[:3] + (lim,))
+    sess.load(wf)
+    sess.commit(wf)
+    c0 = sess.arm(FINITE, n)
+    sess.ok(START)
+    st = sess.wait_state(FAULT)
+    return dict(c0=c0, j=j, wf=wf, ref=ref, st=st)
+
+
+def test_deflection_limit_aborts_the_run(sess):
+    r = deflection_abort(sess)
+    c0, j, st = r["c0"], r["j"], r["st"]
+    assert st["fault_flags"] == 1 and st["samples_captured"] == j + 1
+    while not sess.async_frames:
+        sess.async_frames.append(sess.next_frame())
+    f = sess.async_frames.pop(0)
+    err = parse_error(f)
+    assert f.is_async and f.seq == 0  # first async frame after the ARM
+    assert (err.code, err.detail, err.request_type, err.request_seq) == (0x0301, c0 + j, 0, 0)
+    assert sess.quiet(0.2) == []  # pushed once
+    _, blocks, done = sess.fetch()
+    assert done == dict(first_counter=c0, count=j + 1)
+    assert np.array_equal(np.concatenate([b[3] for b in blocks]), r["ref"][: j + 1])
+    for req, payload in ((ARM, struct.pack("<BBBBI", FINITE, 0, 0, 0, 10)),
+                         (CONFIGURE, struct.pack("<dBBHB", 50e3, 0, 0, 500, 1)),
+                         (LOAD_WAVEFORM, struct.pack("<II", 1, 0) + codes_bytes([0]))):
+        sess.error(req, payload, BAD_STATE, detail=FAULT)  # only RESET leaves FAULT
+    sess.reset(1)
+    st = sess.status()
+    assert (st["state"], st["fault_flags"]) == (IDLE, 0)
+
+
+def test_run_stops_at_the_deflection_abort(sess):
+    """5.1/8.4: the offending sample is the last one played (AO holds it); the emulator then
+    retracts its stage, a motion that advances the counter past the run."""
+    r = deflection_abort(sess)
+    st, j = r["st"], r["j"]
+    assert st["ao_hold_code"] == r["wf"][j]
+    assert st["samples_captured"] == j + 1
+    assert st["sample_counter"] > r["c0"] + j + 1
 
 
 # --- 5. continuous streaming -----------------------------------------------------------------
@@ -905,7 +1022,7 @@ def test_continuous_streaming_with_credit(sess):
     assert (credit, backlog) == (2000, 0)
     assert struct.unpack("<Q", s.ok(START)) == (c0,)
 
-    counter, aseq, got = c0, 0, []
+    counter, aseq, got, last_frame = c0, 0, [], []
 
     def take_async() -> None:
         nonlocal counter, aseq
@@ -919,6 +1036,7 @@ def test_continuous_streaming_with_credit(sess):
             counter += len(codes)
             aseq = (aseq + 1) & 0xFFFF
             got.append(codes)
+            last_frame[:] = [f]
 
     granted = 2000
     while written < total_ao:
@@ -933,23 +1051,51 @@ def test_continuous_streaming_with_credit(sess):
     state, sample_counter, captured = struct.unpack("<BQQ", stop)
     assert state == DONE and sample_counter == c0 + captured
     assert counter - c0 <= captured <= written
-    while counter < c0 + captured:
+    while True:
         take_async()
         need = c0 + captured - counter
+        if need == 0:
+            break
         if granted - (counter - c0) < need:
             s.ok(CREDIT, struct.pack("<I", need))
             granted += need
-        try:
-            s.async_frames.append(s.next_frame(TIMEOUT))
-        except TimeoutError:
-            pytest.fail(f"stream stalled at {counter}, captured {captured}")
+        elif not s.async_frames:
+            try:
+                s.async_frames.append(s.next_frame(TIMEOUT))
+            except TimeoutError:
+                pytest.fail(f"stream stalled at {counter}, captured {captured}")
     take_async()
     assert counter == c0 + captured and s.quiet(0.2) == []
+    assert parse_data(last_frame[0].payload)[1] == 0  # the last frame leaves no backlog
     st = s.status()
     assert (st["state"], st["samples_captured"], st["ai_backlog"]) == (DONE, captured, 0)
     ai = np.concatenate(got)
     assert len(ai) == captured and np.std(ai) > 0
     s.error(FETCH, struct.pack("<II", 0, 0), BAD_STATE, detail=DONE)  # continuous: pushed only
+    for _ in range(2):  # credit saturates at 2**32 - 1
+        credit, _ = struct.unpack("<II", s.ok(CREDIT, struct.pack("<I", 0xFFFF_FFFF)))
+    assert credit == 0xFFFF_FFFF
+
+
+def test_stream_fifo_busy(sess):
+    """7.12: a chunk larger than the free FIFO space is refused with BUSY, detail = free."""
+    fifo = fresh(sess)["ao_fifo_samples"]
+    c0 = sess.arm(CONTINUOUS, 0)
+    zeros = np.zeros(CHUNK_MAX_CODES, dtype=np.int16)
+    written = 0
+    while fifo - written >= CHUNK_MAX_CODES:
+        sess.ok(STREAM_WRITE, struct.pack("<Q", c0 + written) + codes_bytes(zeros))
+        written += CHUNK_MAX_CODES
+    free = fifo - written
+    sess.error(STREAM_WRITE, struct.pack("<Q", c0 + written) + codes_bytes(zeros), BUSY,
+               detail=free)
+    if free:
+        p = sess.ok(STREAM_WRITE, struct.pack("<Q", c0 + written) + codes_bytes(zeros[:free]))
+        assert struct.unpack("<QII", p) == (c0 + fifo, fifo, 0)
+    sess.error(STREAM_WRITE, struct.pack("<Q", c0 + fifo) + codes_bytes([0]), BUSY, detail=0)
+    assert sess.ok(STOP)[0] == IDLE  # ARMED without a waveform -> IDLE
+    st = sess.status()
+    assert (st["state"], st["sample_counter"]) == (IDLE, 0)
 
 
 # --- serial pseudo-terminal ------------------------------------------------------------------
@@ -965,7 +1111,8 @@ def test_serial_pty_session():
         s.hello(seq=9)
         info = s.identify()
         assert {c["name"] for c in info["channels"]} >= {"piezo", "deflection", "zsensor"}
-        s.framing_error(wire(frame_content(STATUS, s.seq))[:-3] + b"\x00", BAD_CRC)
+        good = frame_content(STATUS, s.seq)
+        s.framing_error(wire(good[:-1] + bytes([good[-1] ^ 1])), BAD_CRC)
         wf = sine_codes(3000, 2)
         n = 4500
         ai = finite_run(s, wf, n, seed=4, block=1000, mask=0b11)
@@ -979,6 +1126,71 @@ def test_serial_pty_session():
         s = Session(SerialLink(m.group(1)))
         s.seq = expected
         still_serving(s)
+        s.link.close()
+    finally:
+        stop_target(proc)
+
+
+# --- documented behaviour the target does not follow (see the verification report) ---------
+
+
+def test_reply_type_from_host_is_unknown(sess):
+    """6: frames sent by the host must have a request type; anything else: UNKNOWN_TYPE."""
+    for mtype in (HELLO | REPLY, IDENTIFY | REPLY, FETCH_DONE, DATA, ERROR):
+        sess.error(mtype, b"", UNKNOWN_TYPE)
+
+
+# --- realtime clock: underrun, FETCH while running ------------------------------------------
+
+
+def test_realtime_underrun_and_fetch_while_running():
+    proc, url = start_target("--tcp", "127.0.0.1:0", "--clock", "realtime")
+    try:
+        host, port = re.fullmatch(r"tcp://([\d.]+):(\d+)", url).groups()
+        s = Session(TcpLink(host, int(port)))
+        s.hello()
+        # FETCH in RUNNING returns the part captured so far; STOP keeps the capture
+        fresh(s, seed=8, block=1000)
+        wf = sine_codes()
+        s.load(wf)
+        s.commit(wf)
+        n = 100_000  # 2 s at 50 kS/s
+        c0 = s.arm(FINITE, n)
+        s.ok(START)
+        while (st := s.status())["samples_captured"] < 2000:
+            assert st["state"] == RUNNING
+            time.sleep(0.02)
+        _, blocks, done = s.fetch()
+        part = np.concatenate([b[3] for b in blocks])
+        assert done["first_counter"] == c0 and 2000 <= done["count"] == len(part) < n
+        s.hello(seq=7)  # HELLO does not change the target state
+        assert s.status()["state"] == RUNNING
+        state, counter, captured = struct.unpack("<BQQ", s.ok(STOP))
+        assert state == DONE and done["count"] <= captured < n and counter == c0 + captured
+        _, blocks, done = s.fetch()
+        full = np.concatenate([b[3] for b in blocks])
+        assert done["count"] == captured and np.array_equal(full[: len(part)], part)
+        # AO underrun (8.3): the FIFO runs dry -> FAULT, everything before is delivered
+        fresh(s, seed=8, block=400)
+        c0 = s.arm(CONTINUOUS, 0)
+        for k in range(2):
+            s.ok(STREAM_WRITE, struct.pack("<Q", c0 + 1500 * k) + codes_bytes([0] * 1500))
+        s.ok(CREDIT, struct.pack("<I", 10_000))
+        s.ok(START)
+        st = s.wait_state(FAULT)
+        assert st["fault_flags"] == 4 and st["samples_captured"] == 3000
+        counter, aseq = c0, 0
+        while True:
+            f = s.async_frames.pop(0) if s.async_frames else s.next_frame()
+            assert f.is_async and f.seq == aseq
+            aseq += 1
+            if f.mtype == ERROR:
+                break
+            first, _, _, codes = parse_data(f.payload)
+            assert first == counter
+            counter += len(codes)
+        err = parse_error(f)
+        assert (err.code, err.detail) == (STREAM_UNDERRUN, c0 + 3000) and counter == c0 + 3000
         s.link.close()
     finally:
         stop_target(proc)

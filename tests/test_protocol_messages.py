@@ -298,7 +298,7 @@ IDENTIFY_REPLY = IdentifyReply(
     can_endpoint="virtual:spmdaq0:0x21",
     channels=(
         ChannelInfo(0, ChannelDirection.AO, 16, "piezo", ((-10.0, 10.0),)),
-        ChannelInfo(1, ChannelDirection.AI, 16, "deflection", ((-10.0, 10.0),)),
+        ChannelInfo(0, ChannelDirection.AI, 16, "deflection", ((-10.0, 10.0),)),
     ),
 )
 

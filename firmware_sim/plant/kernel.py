@@ -30,7 +30,8 @@ N_STATE = 12
 
 # Indices into the block flag vector returned by the kernel.
 F_AO_CLIPPED, F_AI_CLIPPED, F_STAGE_STOP, F_CONTACT_SAMPLES = 0, 1, 2, 3
-N_FLAGS = 4
+F_STEPPED = 4  # samples stepped (less than the block when the deflection limit aborted it)
+N_FLAGS = 5
 
 NEWTON_MAX_ITER = 40
 
@@ -125,7 +126,7 @@ def contact_response(surface, k, c1, jeff, prony_a, prony_b, prony_c, prony_j, p
 def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
                state, hyst_y, mode_x, prony_x, delay,
-               stage_velocity, stage_target, stop_deflection,
+               stage_velocity, stage_target, stop_deflection, abort_code,
                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
     """Advance the plant over len(ao) samples.
 
@@ -133,7 +134,8 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
     drift, z sensor); sc: scalar parameters (see params.P_*); state, hyst_y, mode_x, prony_x, delay:
     plant state, updated in place. The coarse stage moves at stage_velocity (m/sample,
     signed) until it reaches stage_target (m), or, while moving up, until the measured
-    deflection reaches stop_deflection (m); the sample index of that stop goes to flags.
+    deflection reaches stop_deflection (m); the sample index of that stop goes to flags. A
+    deflection AI code with |code| > abort_code ends the block after that sample (tip crash).
     Outputs per sample: AI codes of deflection and z sensor, piezo z (m), force (N),
     indentation (m), true deflection (m).
     """
@@ -235,4 +237,7 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
         out_force[n] = force
         out_indent[n] = h
         out_defl[n] = defl
+        flags[F_STEPPED] = n + 1
+        if abs(ai_code) > abort_code:
+            break
     return flags

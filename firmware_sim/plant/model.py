@@ -84,11 +84,14 @@ class Plant:
         self.state[[K.S_FORCE, K.S_FORCE_PREV, K.S_INDENT, K.S_CONTACT]] = 0.0
 
     def run(self, ao: np.ndarray, *, stage_velocity: float = 0.0,
-            stage_target: float = 0.0, stop_deflection: float = np.inf) -> PlantOutput:
+            stage_target: float = 0.0, stop_deflection: float = np.inf,
+            abort_volts: float = np.inf) -> PlantOutput:
         """Step len(ao) samples with AO volts `ao`.
 
         The coarse stage moves at `stage_velocity` (m/s, signed) towards `stage_target` (m),
         stopping early when moving up and the measured deflection reaches `stop_deflection`.
+        A deflection reading beyond +/- `abort_volts` ends the run after that sample: the
+        output is then shorter than `ao`.
         """
         ao = np.ascontiguousarray(ao, dtype=np.float64)
         n = ao.shape[0]
@@ -103,13 +106,19 @@ class Plant:
                      p.prony_j,
                      self.state, self.hyst_y, self.mode_x, self.prony_x, self.delay,
                      stage_velocity / self.sample_rate, stage_target, stop_deflection,
+                     min(abort_volts / p.scalars[3], 1e9),
                      out.ai_codes, out.zsensor_codes, out.z_piezo, out.force, out.indentation,
                      out.deflection,
                      flags)
         out.ao_clipped, out.ai_clipped = int(flags[K.F_AO_CLIPPED]), int(flags[K.F_AI_CLIPPED])
         out.stage_stop, out.contact_samples = int(flags[K.F_STAGE_STOP]), int(
             flags[K.F_CONTACT_SAMPLES])
-        self.samples += n
+        stepped = int(flags[K.F_STEPPED])
+        if stepped < n:
+            for name in ("ai_codes", "zsensor_codes", "z_piezo", "force", "indentation",
+                         "deflection"):
+                setattr(out, name, getattr(out, name)[:stepped])
+        self.samples += stepped
         return out
 
 

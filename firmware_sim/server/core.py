@@ -71,7 +71,9 @@ from spmdaq.protocol import (
     StreamWrite,
     StreamWriteReply,
     TargetState,
+    TriggerEdge,
     TriggerSource,
+    UnknownTypeError,
     VersionMismatchError,
     decode_message,
     first_limit_violation,
@@ -158,6 +160,7 @@ class TargetCore:
         self.n_samples = 0
         self.trigger = TriggerSource.SOFTWARE
         self.trigger_line = 0
+        self.trigger_edge_kind = TriggerEdge.RISING
         self.stop_requested = False
         self.ao_fifo: collections.deque[np.ndarray] = collections.deque()
         self.ao_queued = 0
@@ -190,6 +193,9 @@ class TargetCore:
     def handle(self, frame: Frame, conn: Connection) -> None:
         """Execute one well-framed request from `conn` and send its reply (or ERROR)."""
         try:
+            if not 0 < frame.msg_type < 0x80:
+                raise UnknownTypeError(f"type 0x{frame.msg_type:02x} is not a request",
+                                       msg_type=frame.msg_type, seq=frame.seq)
             msg = decode_message(frame)
         except ProtocolError as exc:
             if self._consume_seq(frame, conn, probe_only=True):
@@ -369,6 +375,7 @@ class TargetCore:
         self._clear_run()
         self.mode, self.n_samples = msg.mode, msg.n_samples
         self.trigger, self.trigger_line = msg.trigger, msg.line
+        self.trigger_edge_kind = msg.edge
         nrows = msg.n_samples if msg.mode == RunMode.FINITE else 0
         self.capture = np.zeros((nrows, self.n_ai), np.int16)
         self.stream_conn = conn
@@ -383,11 +390,13 @@ class TargetCore:
         self._begin_run()
         return StartReply(self.run_start)
 
-    def trigger_edge(self, line: int = 0) -> bool:
-        """The emulator's digital input: an edge on `line` starts a run armed for it."""
+    def trigger_edge(self, line: int = 0, rising: bool = True) -> bool:
+        """The emulator's digital input: an edge on `line` starts a run armed for it (the
+        stage controller's TTL output drives these lines)."""
         with self.lock:
+            wanted = TriggerEdge.RISING if rising else TriggerEdge.FALLING
             if (self.state == TargetState.ARMED and self.trigger == TriggerSource.DIGITAL_EDGE
-                    and self.trigger_line == line):
+                    and self.trigger_line == line and self.trigger_edge_kind == wanted):
                 self._begin_run()
                 return True
             return False
@@ -555,7 +564,7 @@ class TargetCore:
             if self.stop_requested:
                 break
             task.wait_turn()
-            out = task.step(ao[i0:i0 + block])
+            out = task.step(ao[i0:i0 + block], abort_volts=self.limits.deflection_max_v)
             rows = self._ai_rows(out)
             bad = self._deflection_violation(out.ai_codes)
             with self.lock:
@@ -606,7 +615,7 @@ class TargetCore:
                         self.stop_requested):
                     self.cond.wait(0.5)  # freerun: wait for the host's credit
             task.wait_turn()
-            out = task.step(self._codes_to_volts(codes))
+            out = task.step(self._codes_to_volts(codes), abort_volts=self.limits.deflection_max_v)
             rows = self._ai_rows(out)
             bad = self._deflection_violation(out.ai_codes)
             with self.lock:

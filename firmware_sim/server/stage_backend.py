@@ -15,6 +15,14 @@ class EngineStage:
 
     def __init__(self, core: TargetCore):
         self.core = core
+        self._ttl: dict[int, bool] = {}  # TTL output levels, wired to the DAQ trigger inputs
+
+    def set_trigger_line(self, line: int, level: bool) -> None:
+        """Drive TTL output `line`; its edges reach the target's digital trigger input."""
+        before = self._ttl.get(line, False)
+        self._ttl[line] = level
+        if level != before:
+            self.core.trigger_edge(line, rising=level)
 
     def _engine(self):
         core = self.core
