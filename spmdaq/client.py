@@ -72,7 +72,7 @@ class ProtocolClient:
         self.timeout = timeout
         self._seq = 0
         self._lock = threading.Lock()  # one request at a time
-        self._pending: _Pending | None = None
+        self._pending: dict[int, _Pending] = {}
         self._pending_lock = threading.Lock()
         self.stream: queue.Queue[StreamChunk] = queue.Queue()
         self.async_errors: list[ProtocolError] = []
@@ -105,8 +105,8 @@ class ProtocolClient:
             self._reader_error = exc
         finally:
             with self._pending_lock:
-                if self._pending is not None:
-                    self._pending.done.set()
+                for pending in self._pending.values():
+                    pending.done.set()
 
     def _dispatch(self, frame: Frame) -> None:
         if frame.is_async:
@@ -119,8 +119,8 @@ class ProtocolClient:
                 self.stream.put(StreamChunk(-1, None, 0, 0, frame.seq))  # wake readers
             return
         with self._pending_lock:
-            pending = self._pending
-            if pending is None or frame.seq != pending.seq:
+            pending = self._pending.get(frame.seq)
+            if pending is None:
                 return  # a late reply to a request that already timed out
             pending.frames.append(frame)
             final = not (pending.multi and frame.msg_type == MsgType.DATA)
@@ -136,37 +136,63 @@ class ProtocolClient:
                 raise type(err)(str(err))
             raise TargetLost(f"reader thread failed: {err!r}") from err
 
-    def _exchange(self, msg: Message, timeout: float | None, multi: bool) -> list[Frame]:
+    def _wait(self, pending: _Pending, limit: float, what: str) -> None:
+        deadline = time.monotonic() + limit
+        while True:
+            got = len(pending.frames)
+            if pending.done.wait(min(0.05, max(deadline - time.monotonic(), 0))):
+                return
+            if len(pending.frames) > got:  # multi-frame replies extend the deadline
+                deadline = time.monotonic() + limit
+            self._check_alive()
+            if time.monotonic() > deadline:
+                raise TargetTimeout(f"no reply to {what} within {limit:g} s")
+
+    def _exchange_many(self, msgs: list[Message], timeout: float | None,
+                       multi: bool) -> list[list[Frame]]:
+        """Send `msgs` back to back (pipelined), then collect each one's reply frames."""
         with self._lock:
             self._check_alive()
-            if isinstance(msg, Hello):
+            if isinstance(msgs[0], Hello):
                 self._seq = 0
-            seq = self._seq
-            pending = _Pending(seq, multi=multi)
+            pendings = []
+            wire = bytearray()
+            for msg in msgs:
+                pending = _Pending(self._seq, multi=multi)
+                pendings.append(pending)
+                wire += msg.encode(self._seq)
+                self._seq = (self._seq + 1) % SEQ_MOD
             with self._pending_lock:
-                self._pending = pending
+                for pending in pendings:
+                    self._pending[pending.seq] = pending
             try:
-                self.transport.write(msg.encode(seq))
-            except TransportClosed as exc:
-                raise TargetLost(str(exc)) from exc
-            self._seq = (seq + 1) % SEQ_MOD
-            limit = self.timeout if timeout is None else timeout
-            deadline = time.monotonic() + limit
-            while True:
-                got = len(pending.frames)
-                if pending.done.wait(min(0.05, max(deadline - time.monotonic(), 0))):
-                    break
-                if len(pending.frames) > got:  # multi-frame replies extend the deadline
-                    deadline = time.monotonic() + limit
-                self._check_alive()
-                if time.monotonic() > deadline:
-                    with self._pending_lock:
-                        self._pending = None
-                    raise TargetTimeout(f"no reply to {type(msg).__name__} within {limit:g} s")
-            with self._pending_lock:
-                self._pending = None
+                try:
+                    self.transport.write(bytes(wire))
+                except TransportClosed as exc:
+                    raise TargetLost(str(exc)) from exc
+                limit = self.timeout if timeout is None else timeout
+                for msg, pending in zip(msgs, pendings, strict=True):
+                    self._wait(pending, limit, type(msg).__name__)
+            finally:
+                with self._pending_lock:
+                    for pending in pendings:
+                        self._pending.pop(pending.seq, None)
             self._check_alive()
-            return pending.frames
+            return [p.frames for p in pendings]
+
+    def _exchange(self, msg: Message, timeout: float | None, multi: bool) -> list[Frame]:
+        return self._exchange_many([msg], timeout, multi)[0]
+
+    def request_many(self, msgs: list[Message], *, timeout: float | None = None
+                     ) -> list[Message]:
+        """Pipelined requests (e.g. STREAM_WRITE chunks): replies in order; the first ERROR
+        reply is raised after all replies arrived."""
+        replies = [decode_message(frames[-1]) for frames in
+                   self._exchange_many(list(msgs), timeout, multi=False)]
+        for reply in replies:
+            if isinstance(reply, ErrorReply):
+                raise reply.to_exception()
+        return replies
 
     def request(self, msg: Message, *, timeout: float | None = None) -> Message:
         """Send one request and return its reply; an ERROR reply is raised as ProtocolError."""

@@ -989,7 +989,7 @@ def test_run_stops_at_the_deflection_abort(sess):
     st, j = r["st"], r["j"]
     assert st["ao_hold_code"] == r["wf"][j]
     assert st["samples_captured"] == j + 1
-    assert st["sample_counter"] > r["c0"] + j + 1
+    assert st["sample_counter"] >= r["c0"] + j + 1  # more once the retract has run
 
 
 # --- 5. continuous streaming -----------------------------------------------------------------

@@ -20,6 +20,7 @@ from spmdaq.backends.base import (
 )
 from spmdaq.client import ProtocolClient, TargetLost
 from spmdaq.protocol import (
+    MAX_CHUNK_SAMPLES,
     Arm,
     ChannelDirection,
     CommitWaveform,
@@ -107,10 +108,10 @@ class ProtocolBackend(Backend):
 
     def stream_write(self, start_counter: int, codes: np.ndarray) -> int:
         codes = np.ascontiguousarray(codes, dtype=np.int16)
-        nxt = start_counter
-        for i in range(0, len(codes), 2044):
-            nxt = self.client.request(StreamWrite(nxt, codes[i:i + 2044])).next_counter
-        return nxt
+        chunk = MAX_CHUNK_SAMPLES
+        msgs = [StreamWrite(start_counter + i, codes[i:i + chunk])
+                for i in range(0, len(codes), chunk)]
+        return self.client.request_many(msgs)[-1].next_counter
 
     def grant_credit(self, samples: int) -> None:
         self.client.request(Credit(int(samples)))
