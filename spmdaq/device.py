@@ -103,7 +103,11 @@ class Device:
         ao = self.info.channel("ao", 0)
         self.ao_range: tuple[float, float] = ao.ranges[0]
         self.ai_ranges = {c.name: c.ranges[0] for c in self.info.channels if c.direction == "ai"}
-        self._limits = backend.set_limits(DEFAULT_LIMITS)
+        st = backend.status()
+        if st.state in (TargetState.RUNNING, TargetState.ARMED, TargetState.FAULT):
+            self._limits = st.limits  # reconnected to a busy target: take what is in force
+        else:
+            self._limits = backend.set_limits(DEFAULT_LIMITS)
         self._stage = None
         self._task: Task | None = None
 

@@ -15,7 +15,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-EMULATOR_TABLES = ("daq", "piezo", "cantilever", "samples", "stage", "noise", "engine")
+EMULATOR_TABLES = ("daq", "piezo", "cantilever", "samples", "stage", "noise", "engine",
+                   "faults")
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "measure": {

@@ -227,7 +227,11 @@ class _Data:
         g = self.group("analysis")
         if g is None:
             return None
-        return g.json.get("result") or g.json.get("prony") and {"prony": g.json["prony"]}
+        if "result" in g.json:  # what the pipeline writes
+            return g.json["result"]
+        if "prony" in g.json:  # the layout docs/record-format.md describes
+            return {"prony": g.json["prony"]}
+        return None
 
     def fitted_series(self) -> PronySeries | None:
         p = _get(self.result_json() or {}, "prony")

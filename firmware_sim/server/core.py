@@ -18,6 +18,7 @@ import numpy as np
 
 from firmware_sim.config import Config
 from firmware_sim.engine import Engine
+from firmware_sim.server.faults import FaultInjector
 from spmdaq.protocol import (
     MAX_DATA_SAMPLES,
     PROTOCOL_VERSION,
@@ -93,10 +94,17 @@ FREERUN_MAX_BLOCKS = 8  # a freerun stream steps up to this many queued blocks a
 
 
 class Connection:
-    """One host connection: its negotiated version, expected seq and a way to send."""
+    """One host connection: its negotiated version, expected seq and a way to send.
 
-    def __init__(self, send: Callable[[bytes], None], name: str = "host"):
+    `close` (if given) drops the link from the target's side (fault injection); `mangle`
+    (if given) passes every outgoing chunk through the fault injector."""
+
+    def __init__(self, send: Callable[[bytes], None], name: str = "host", *,
+                 close: Callable[[], None] | None = None,
+                 mangle: Callable[[bytes], bytes] | None = None):
         self._send = send
+        self._close = close
+        self._mangle = mangle
         self._lock = threading.Lock()
         self.name = name
         self.version: int | None = None
@@ -106,11 +114,23 @@ class Connection:
     def send(self, frame: bytes) -> None:
         if self.closed:
             return
+        if self._mangle is not None:
+            frame = self._mangle(frame)
         with self._lock:
             try:
                 self._send(frame)
             except (OSError, EOFError):  # the host went away; the target keeps running
                 self.closed = True
+
+
+    def drop(self) -> None:
+        """Close the link from this side, as a pulled cable would."""
+        self.closed = True
+        if self._close is not None:
+            try:
+                self._close()
+            except OSError:
+                pass
 
 
 @dataclass
@@ -140,7 +160,7 @@ class TargetCore:
                              self.ai_range[1])
         self._clear_all()
         self._run_thread: threading.Thread | None = None
-        self.hooks: list[Callable[[str, int], None]] = []  # fault injection later
+        self.faults = FaultInjector(config)
 
     # ---------------------------------------------------------------- state helpers
 
@@ -575,6 +595,7 @@ class TargetCore:
                     self._abort(FaultFlags.DEFLECTION_LIMIT, ErrorCode.DEFLECTION_LIMIT,
                                 self.run_start + i0 + bad, "deflection over the limit")
                     break
+                self._inject_faults()
         if self.fault & FaultFlags.DEFLECTION_LIMIT:
             self._retract_after_abort()
 
@@ -632,8 +653,15 @@ class TargetCore:
                                 self.run_start + self.captured - 1, "deflection over the limit")
                     break
                 self._push_locked()
+                self._inject_faults()
         if self.fault & FaultFlags.DEFLECTION_LIMIT:
             self._retract_after_abort()
+
+    def _inject_faults(self) -> None:
+        """Configured faults due at this sample counter (lock held: a stall freezes all)."""
+        conn = self.stream_conn
+        self.faults.at_counter(self.engine.sample_counter,
+                               disconnect=conn.drop if conn is not None else (lambda: None))
 
     def _take_ao(self, n: int) -> np.ndarray:
         parts, need = [], n

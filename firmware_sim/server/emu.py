@@ -47,7 +47,10 @@ def main(argv: list[str] | None = None) -> int:
         return os.read(0, 1 << 16)
 
     try:
-        serve_stream(core, Connection(ring.write, name="emu"), read, stop)
+        faults = core.faults
+        conn = Connection(ring.write, name="emu", close=ring.close,
+                          mangle=faults.mangle if faults.mangles_bytes else None)
+        serve_stream(core, conn, read, stop)
     finally:
         stage.stop()
         core.shutdown()

@@ -67,6 +67,15 @@ class PtyLink:
             n = os.write(self.master, view)
             view = view[n:]
 
+    def _hangup(self) -> None:
+        """A pulled serial cable: the pty goes away (the host's reads fail)."""
+        self._stop.set()
+        for fd in (self.master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
     def _read(self) -> bytes | None:
         ready, _, _ = select.select([self.master], [], [], 0.2)
         if not ready:
@@ -77,7 +86,9 @@ class PtyLink:
             return None  # the host side closed; the slave stays open for the next host
 
     def _serve(self) -> None:
-        conn = Connection(self._write, name=self.path)
+        faults = self.core.faults
+        conn = Connection(self._write, name=self.path, close=self._hangup,
+                          mangle=faults.mangle if faults.mangles_bytes else None)
         serve_stream(self.core, conn, self._read, self._stop)
 
     def stop(self) -> None:
@@ -134,7 +145,13 @@ class TcpLink:
             except OSError:
                 return b""
 
-        conn = Connection(client.sendall, name=f"{addr[0]}:{addr[1]}")
+        faults = self.core.faults
+
+        def hangup() -> None:
+            client.shutdown(socket.SHUT_RDWR)
+
+        conn = Connection(client.sendall, name=f"{addr[0]}:{addr[1]}", close=hangup,
+                          mangle=faults.mangle if faults.mangles_bytes else None)
         try:
             serve_stream(self.core, conn, read, self._stop)
         finally:

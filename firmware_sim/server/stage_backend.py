@@ -5,7 +5,12 @@ from __future__ import annotations
 from typing import Any
 
 from firmware_sim.server.core import TargetCore
-from firmware_sim.stage_node import FAULT_BUSY, FAULT_NOT_RETRACTED, StageBackendError
+from firmware_sim.stage_node import (
+    FAULT_BUSY,
+    FAULT_MOTOR_STALL,
+    FAULT_NOT_RETRACTED,
+    StageBackendError,
+)
 
 ENGINE_WAIT = 2.0  # s a stage command waits for a run or another motion to finish
 
@@ -26,6 +31,8 @@ class EngineStage:
 
     def _engine(self):
         core = self.core
+        if core.faults.next_motion_fails():
+            raise StageBackendError(FAULT_MOTOR_STALL, "z motor stall (injected fault)")
         if not core.engine_lock.acquire(timeout=ENGINE_WAIT):
             raise StageBackendError(FAULT_BUSY, "the target is running; stage motion refused")
         return core.engine_lock
