@@ -37,9 +37,18 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    from firmware_sim.server.links import is_loopback
+
+    token = args.token
+    if token is None and args.tcp and not is_loopback(host):
+        import secrets
+
+        token = secrets.token_urlsafe(16)
     target = start_target(config, link="serial" if args.serial else "tcp", host=host,
-                          port=port, clock=args.clock, advertise=args.advertise)
+                          port=port, clock=args.clock, advertise=args.advertise, token=token)
     print(f"listening {target.url}", flush=True)
+    if token is not None:
+        print(f"token {token}  (clients open tcp://HOST:PORT?token=...)", flush=True)
     print(f"stage {target.stage.endpoint}  clock {target.core.engine.clock_name}  "
           f"{config['daq.sample_rate']:g} S/s", flush=True)
     serve_until_signalled(target, stop)
@@ -139,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="serve on a pseudo-terminal (prints listening serial:///dev/pts/N)")
     link.add_argument("--tcp", metavar="HOST:PORT",
                       help="serve on TCP (default 127.0.0.1 with a free port)")
+    emu.add_argument("--token", help="secret clients must present; required (and generated "
+                     "if not given) when --tcp binds an address other than loopback")
     emu.add_argument("--advertise", action="store_true",
                      help="announce the target with zeroconf as _spmdaq._tcp.local. (127.0.0.1)")
     emu.set_defaults(func=_cmd_emulate)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 import spmdaq
 
@@ -46,3 +47,29 @@ def test_stage_moves_over_can_and_changes_the_plant():
         assert stage.status().site == "sapphire"
         assert stage.approach(10e-9, max_travel=25e-6, timeout=30)
         assert stage.status().in_contact
+
+
+def test_non_loopback_serving_needs_the_token(emulated):
+    # bound on all interfaces, but the test only ever connects to 127.0.0.1
+    with emulated("--tcp", "0.0.0.0:0", "--token", "s3cret", "--clock", "freerun") as (url, _):
+        port = url.rsplit(":", 1)[1]
+        local = f"tcp://127.0.0.1:{port}"
+        with pytest.raises(spmdaq.TargetError):
+            spmdaq.open(local)  # no token: the target hangs up
+        with pytest.raises(spmdaq.TargetError):
+            spmdaq.open(local + "?token=wrong")
+        with spmdaq.open(local + "?token=s3cret") as dev:
+            assert dev.info.model == "spmdaq-sim"
+
+
+def test_non_loopback_without_token_gets_a_generated_one():
+    proc = subprocess.Popen([sys.executable, "-m", "spmdaq", "emulate", "--tcp", "0.0.0.0:0",
+                             "--clock", "freerun"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().startswith("listening tcp://0.0.0.0:")
+        line = proc.stdout.readline()
+        assert line.startswith("token ") and len(line.split()[1]) >= 16
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        proc.stdout.close()

@@ -12,6 +12,8 @@ framing errors are answered with ERROR frames and the link resynchronises on the
 
 from __future__ import annotations
 
+import hmac
+import ipaddress
 import os
 import select
 import socket
@@ -101,10 +103,28 @@ class PtyLink:
                 pass
 
 
-class TcpLink:
-    """Serve the protocol on TCP. Binds 127.0.0.1 by default; each client its own session."""
+TOKEN_PREFIX = b"SPMDAQ-TOKEN "
+TOKEN_WAIT = 5.0  # s a client has to present its token
 
-    def __init__(self, core: TargetCore, host: str = "127.0.0.1", port: int = 0):
+
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return False
+
+
+class TcpLink:
+    """Serve the protocol on TCP. Binds 127.0.0.1 by default; each client its own session.
+
+    On any other address a `token` is required: a client must first send the line
+    ``SPMDAQ-TOKEN <token>\n`` (docs/protocol.md, section 2) or it is disconnected."""
+
+    def __init__(self, core: TargetCore, host: str = "127.0.0.1", port: int = 0,
+                 token: str | None = None):
+        if token is None and not is_loopback(host):
+            raise ValueError(f"serving on {host} (not loopback) needs a token")
+        self.token = token
         self.core = core
         self.sock = socket.create_server((host, port))
         self.host, self.port = self.sock.getsockname()[:2]
@@ -134,10 +154,36 @@ class TcpLink:
             threading.Thread(target=self._serve, args=(client, addr), daemon=True,
                              name=f"tcp-{addr[1]}").start()
 
+    def _authenticated(self, client: socket.socket) -> tuple[bool, bytes]:
+        """Read the token line; returns (accepted, bytes that followed it)."""
+        client.settimeout(TOKEN_WAIT)
+        data = b""
+        try:
+            while b"\n" not in data and len(data) < 512:
+                chunk = client.recv(512)
+                if not chunk:
+                    return False, b""
+                data += chunk
+        except OSError:
+            return False, b""
+        line, _, rest = data.partition(b"\n")
+        expected = TOKEN_PREFIX + self.token.encode()
+        return hmac.compare_digest(line.strip(), expected), rest
+
     def _serve(self, client: socket.socket, addr) -> None:
+        early = b""
+        if self.token is not None:
+            ok, early = self._authenticated(client)
+            if not ok:
+                client.close()
+                return
         client.settimeout(0.2)
 
+        pending = [early] if early else []
+
         def read() -> bytes | None:
+            if pending:
+                return pending.pop()
             try:
                 return client.recv(1 << 16)
             except TimeoutError:

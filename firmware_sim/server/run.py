@@ -33,7 +33,7 @@ class RunningTarget:
 
 def start_target(config: Config, *, link: str = "tcp", host: str = "127.0.0.1",
                  port: int = 0, clock: str | None = None, advertise: bool = False,
-                 serial: str = "SIM-0001") -> RunningTarget:
+                 serial: str = "SIM-0001", token: str | None = None) -> RunningTarget:
     """Start a target serving on `link` ('tcp' or 'serial'); returns it running."""
     core = TargetCore(config, clock=clock, identity=Identity(serial=serial))
     stage = StageService(EngineStage(core)).start()
@@ -41,7 +41,7 @@ def start_target(config: Config, *, link: str = "tcp", host: str = "127.0.0.1",
     if link == "serial":
         served: PtyLink | TcpLink = PtyLink(core).start()
     elif link == "tcp":
-        served = TcpLink(core, host=host, port=port).start()
+        served = TcpLink(core, host=host, port=port, token=token).start()
     else:
         raise ValueError(f"unknown link {link!r}: expected 'tcp' or 'serial'")
     target = RunningTarget(core, served, stage)

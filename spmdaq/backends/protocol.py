@@ -164,7 +164,9 @@ class TcpBackend(ProtocolBackend):
         parts = urlsplit(url)
         if not parts.hostname or not parts.port:
             raise ValueError(f"tcp URL needs host and port, e.g. tcp://127.0.0.1:5025: {url}")
-        return cls(TcpTransport(parts.hostname, parts.port))
+        query = {k: v[-1] for k, v in parse_qs(parts.query).items()}
+        token = options.pop("token", query.get("token"))
+        return cls(TcpTransport(parts.hostname, parts.port, token=token))
 
 
 class EmuBackend(ProtocolBackend):

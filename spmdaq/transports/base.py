@@ -78,10 +78,12 @@ class SerialTransport(Transport):
 class TcpTransport(Transport):
     """A TCP connection to `host:port`."""
 
-    def __init__(self, host: str, port: int, timeout: float = 5.0):
+    def __init__(self, host: str, port: int, timeout: float = 5.0, token: str | None = None):
         self.url = f"tcp://{host}:{port}"
         try:
             self.sock = socket.create_connection((host, port), timeout=timeout)
+            if token is not None:  # docs/protocol.md section 2: before any frame
+                self.sock.sendall(b"SPMDAQ-TOKEN " + token.encode() + b"\n")
         except OSError as exc:
             raise TransportClosed(f"cannot connect to {host}:{port}: {exc}") from exc
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
