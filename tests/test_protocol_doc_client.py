@@ -1046,6 +1046,9 @@ def test_continuous_streaming_with_credit(sess):
             s.ok(CREDIT, struct.pack("<I", 2000))
             granted += 2000
         take_async()
+    while counter - c0 < 4 * block:  # a loaded machine may not have run much yet
+        s.async_frames.append(s.next_frame(TIMEOUT))
+        take_async()
     assert all(len(c) == block for c in got)  # while running only full blocks are pushed
     stop = s.ok(STOP)
     state, sample_counter, captured = struct.unpack("<BQQ", stop)
