@@ -93,6 +93,21 @@ AI_NAMES = ("deflection", "zsensor")
 FREERUN_MAX_BLOCKS = 8  # a freerun stream steps up to this many queued blocks at once
 
 
+def _pop_rows(fifo: collections.deque, n: int) -> np.ndarray:
+    """The first n rows of a FIFO of arrays, removed from it (it must hold at least n)."""
+    parts = []
+    while n:
+        head = fifo[0]
+        if len(head) <= n:
+            parts.append(fifo.popleft())
+            n -= len(head)
+        else:
+            parts.append(head[:n])
+            fifo[0] = head[n:]
+            n = 0
+    return np.concatenate(parts)
+
+
 class Connection:
     """One host connection: its negotiated version, expected seq and a way to send.
 
@@ -664,18 +679,8 @@ class TargetCore:
                                disconnect=conn.drop if conn is not None else (lambda: None))
 
     def _take_ao(self, n: int) -> np.ndarray:
-        parts, need = [], n
-        while need:
-            head = self.ao_fifo[0]
-            if len(head) <= need:
-                parts.append(self.ao_fifo.popleft())
-                need -= len(head)
-            else:
-                parts.append(head[:need])
-                self.ao_fifo[0] = head[need:]
-                need = 0
         self.ao_queued -= n
-        return np.concatenate(parts)
+        return _pop_rows(self.ao_fifo, n)
 
     def _queue_ai(self, rows: np.ndarray) -> None:
         if len(rows):
@@ -701,18 +706,8 @@ class TargetCore:
             self.credit -= k
 
     def _pop_ai(self, k: int) -> np.ndarray:
-        parts, need = [], k
-        while need:
-            head = self.ai_buffer[0]
-            if len(head) <= need:
-                parts.append(self.ai_buffer.popleft())
-                need -= len(head)
-            else:
-                parts.append(head[:need])
-                self.ai_buffer[0] = head[need:]
-                need = 0
         self.backlog -= k
-        return np.concatenate(parts)
+        return _pop_rows(self.ai_buffer, k)
 
     def _abort(self, flag: FaultFlags, code: ErrorCode, counter: int, text: str) -> None:
         """Abort the run (lock held): FAULT, flag, one async ERROR to the arming host."""
