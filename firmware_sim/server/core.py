@@ -171,6 +171,11 @@ class TargetCore:
         self.ai_range = (-config["daq.ai_range"], config["daq.ai_range"])
         self.block_size = 1000
         self.ai_mask = 1
+        # the slowest clock that still samples every plant mode above Nyquist
+        modes = [config["piezo.resonance_hz"], *config["piezo.higher_modes_hz"],
+                 config["cantilever.free_resonance_hz"]]
+        self.rate_min = max(10e3, 2.02 * max(modes))
+        self.rate_max = 200e3
         self.limits = Limits(self.ao_range[0], self.ao_range[1], 2 * self.ao_range[1],
                              self.ai_range[1])
         self._clear_all()
@@ -296,7 +301,7 @@ class TargetCore:
         ident = self.identity
         return IdentifyReply(
             protocol_version=conn.version or PROTOCOL_VERSION,
-            sample_rate_min_hz=10e3, sample_rate_max_hz=200e3,
+            sample_rate_min_hz=self.rate_min, sample_rate_max_hz=self.rate_max,
             latency_samples=self.engine.plant.params.latency,
             max_waveform_samples=MAX_WAVEFORM, max_capture_samples=MAX_CAPTURE,
             ao_fifo_samples=AO_FIFO, ai_buffer_samples=AI_BUFFER,
@@ -306,8 +311,10 @@ class TargetCore:
 
     def _configure(self, msg: Configure, conn: Connection) -> ConfigureReply:
         self._require(TargetState.IDLE, TargetState.LOADED, TargetState.DONE)
-        if not 10e3 <= msg.sample_rate_hz <= 200e3:
-            raise OutOfRangeError(f"sample rate {msg.sample_rate_hz:g} Hz outside 10e3..200e3")
+        if not self.rate_min <= msg.sample_rate_hz <= self.rate_max:
+            raise OutOfRangeError(f"sample rate {msg.sample_rate_hz:g} Hz outside "
+                                  f"{self.rate_min:g}..{self.rate_max:g} Hz (this plant's modes "
+                                  "must stay below Nyquist)")
         if msg.ao_range_index != 0 or msg.ai_range_index != 0:
             raise OutOfRangeError("range index past the list (one range per channel)")
         if not msg.ai_channels & 1 or msg.ai_channels >= 1 << len(AI_NAMES):
@@ -338,6 +345,10 @@ class TargetCore:
                 lim.ao_slew_v_per_sample <= 0) or not 0 < lim.deflection_max_v <= self.ai_range[1]:
             raise OutOfRangeError("limits must be finite, ao_min < ao_max inside the AO range, "
                                   "slew > 0 and 0 < deflection_max <= the AI range")
+        hold = self._codes_to_volts(np.array([self._hold_code()]))[0]
+        if not lim.ao_min_v <= hold <= lim.ao_max_v:
+            raise LimitViolationError(f"AO holds {hold:.4f} V, outside the new limits "
+                                      f"[{lim.ao_min_v:g}, {lim.ao_max_v:g}] V: move it first")
         self.limits = lim
         return SetLimitsReply(self.limits)
 
