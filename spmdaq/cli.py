@@ -62,7 +62,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
 
     opts = MeasureOptions(device=args.device, config=args.config, out=args.out,
                           json=args.json, seed=args.seed, max_iterations=args.max_iterations,
-                          target_error=args.target_error)
+                          target_error=args.target_error, resume=args.resume)
     try:
         cfg, _ = build_config(opts)
         with MeasureView(cfg["miic"]["max_iterations"]) as view:
@@ -76,8 +76,9 @@ def _cmd_measure(args: argparse.Namespace) -> int:
               "failure and is marked incomplete", file=sys.stderr)
         return 1
     miic = out["miic"]
+    last = f"{miic['rms_error'][-1]:.2%}" if miic["rms_error"] else "n/a"
     print(f"MIIC: {miic['iterations']} iterations, in-band error "
-          f"{miic['rms_error'][-1]:.2%} ({miic['verdict']}); k = "
+          f"{last} ({miic['verdict']}); k = "
           f"{out['calibration']['spring_constant']:.4g} N/m, invols = "
           f"{out['calibration']['invols_nm_per_volt']:.4g} nm/V; record {out['record']}")
     return 0
@@ -163,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     mea.add_argument("--max-iterations", type=int, dest="max_iterations")
     mea.add_argument("--target-error", type=float, dest="target_error",
                      help="in-band relative RMS tracking error that ends MIIC (e.g. 0.01)")
+    mea.add_argument("--resume", metavar="run.h5",
+                     help="continue the interrupted run kept in this record")
     mea.set_defaults(func=_cmd_measure)
     ana = sub.add_parser("analyze", help="re-analyse a stored run record offline")
     ana.add_argument("record", metavar="run.h5")

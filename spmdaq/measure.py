@@ -31,6 +31,7 @@ class MeasureOptions:
     max_iterations: int | None = None
     target_error: float | None = None
     overwrite: bool = True
+    resume: str | None = None  # an incomplete run record to continue
 
 
 def build_config(opts: MeasureOptions) -> tuple[dict, dict]:
@@ -77,14 +78,16 @@ def _explicit_keys(path: str | None) -> set[str]:
 
 def summary(result: MeasurementResult, record_path: str | None) -> dict[str, Any]:
     """The JSON summary (`--json`): MIIC history, calibration, record path."""
-    steps = result.miic_steps
+    trials = [{"rms_error": s.metrics.in_band, "rms_error_full_band": s.metrics.full_band,
+               "max_error": s.metrics.max_error, "dc_error": s.metrics.dc_error}
+              for s in result.miic_steps]
+    trials = [{k: float(t[k]) for k in ("rms_error", "rms_error_full_band", "max_error",
+                                        "dc_error")} for t in result.miic_recorded] + trials
     return {
         "miic": {
-            "rms_error": [s.metrics.in_band for s in steps],
-            "rms_error_full_band": [s.metrics.full_band for s in steps],
-            "max_error": [s.metrics.max_error for s in steps],
-            "dc_error": [s.metrics.dc_error for s in steps],
-            "iterations": len(steps),
+            **{key: [t[key] for t in trials] for key in ("rms_error", "rms_error_full_band",
+                                                         "max_error", "dc_error")},
+            "iterations": len(trials),
             "converged": result.miic_verdict == "converged",
             "verdict": result.miic_verdict,
         },
@@ -108,10 +111,43 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
     from spmdaq import __version__
     from spmdaq.record import RunRecord
 
-    cfg, emulator = build_config(opts)
-    explicit = _explicit_keys(opts.config)
+    resume = None
+    if opts.resume:
+        from firmware_sim import Config
+        from spmdaq.plans.resume import resume_state
+        from spmdaq.record import open_record
+
+        with open_record(opts.resume) as reader:
+            if reader.complete:
+                raise ValueError(f"{opts.resume} is a complete run record: nothing to resume")
+            stored = reader.config
+            resume = resume_state(reader)
+        cfg = stored["measurement"]
+        for key, value in (("max_iterations", opts.max_iterations),
+                           ("target_error", opts.target_error)):
+            if value is not None:
+                cfg["miic"][key] = value
+        opts.out = opts.resume
+        emu_config = None
+        if stored.get("emulator"):
+            from firmware_sim.config import parse_config
+
+            # the faults injected into the interrupted session are not the new session's
+            defaults = dict(parse_config())
+            emu_config = Config({k: (defaults[k] if k.startswith("faults.") else v)
+                                 for k, v in stored["emulator"].items()})
+    else:
+        cfg, emulator = build_config(opts)
+        explicit = _explicit_keys(opts.config)
     if device is not None:
-        dev, emu_config, owned = device, None, False
+        dev, owned = device, False
+        emu_config = None if resume is None else emu_config
+    elif resume is not None:
+        import spmdaq
+
+        dev = (spmdaq.open(opts.device) if opts.device else
+               spmdaq.open("emu://", config=emu_config, clock="freerun"))
+        owned = True
     else:
         (dev, emu_config), owned = open_device(opts, cfg, emulator, explicit), True
     started = time.time()
@@ -124,14 +160,17 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
                   "latency_samples": info.latency_samples}
         full_config = {"measurement": cfg,
                        "emulator": dict(emu_config) if emu_config is not None else None}
-        record = RunRecord.create(opts.out, config=full_config,
-                                  seeds={"measure": m["seed"]}, device=device,
-                                  software_version=__version__, overwrite=opts.overwrite)
+        if resume is not None:
+            record = RunRecord.resume(opts.out, software_version=__version__)
+        else:
+            record = RunRecord.create(opts.out, config=full_config,
+                                      seeds={"measure": m["seed"]}, device=device,
+                                      software_version=__version__, overwrite=opts.overwrite)
         with record:
             runner = PlanRunner(dev, record, sample_rate=m["sample_rate"], reporter=reporter,
                                 stage_timeout=cfg["approach"]["timeout"],
                                 should_stop=should_stop)
-            result = runner.run(broadband_measurement(cfg))
+            result = runner.run(broadband_measurement(cfg, resume))
             out = summary(result, opts.out)
             out["elapsed_s"] = time.time() - started
             analysis = _analyze(record, result, cfg, reporter)

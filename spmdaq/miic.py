@@ -521,6 +521,8 @@ class MiicLearner:
     dc_gain : m/V fallback for the incremental DC update when no low bin is usable on a trial;
         default 1 / alpha.
     dc_mode : "incremental" (default, affine-safe) or "ratio" (bare Eq. 1 at DC).
+    initial_input, first_iteration : warm start from a drive (one copy, V) already learned,
+        numbering trials from first_iteration (a resumed run).
     target_error : CONVERGED when metrics.in_band <= target_error.
     max_iterations : trial k = max_iterations is the last one (so at most max_iterations + 1
         trials); ITERATION_LIMIT after it.
@@ -550,6 +552,8 @@ class MiicLearner:
         min_output_fraction: float = 1e-3,
         dc_gain_band_hz: float = 50.0,
         growth_tolerance: float = 0.0,
+        initial_input: np.ndarray | None = None,
+        first_iteration: int = 0,
     ) -> None:
         zd = np.asarray(zd_copy, dtype=float)
         if zd.ndim != 1 or zd.size < 2 or not np.all(np.isfinite(zd)):
@@ -605,10 +609,15 @@ class MiicLearner:
         u_spec = initial_spectrum(self._zd_spec, float(alpha), self._eligible)
         if dc_input is not None:
             u_spec[0] = float(dc_input) * self._n
+        if initial_input is not None:  # warm start (a resumed run): go on from this drive
+            u_spec = np.fft.rfft(np.asarray(initial_input, dtype=float))
+            if u_spec.size != self._frequencies.size:
+                raise ValueError("initial_input must be one copy of the drive")
+            u_spec[~self._eligible] = 0.0
         self._u_spec = u_spec
         self._u = np.fft.irfft(u_spec, n=self._n)
         self._u0 = self._u.copy()
-        self._iteration = 0
+        self._iteration = int(first_iteration)
         self._history: list[Step] = []
         self._best_input = self._u.copy()
         self._best_metrics: TrackingMetrics | None = None

@@ -147,7 +147,7 @@ def inputs_from_record(reader) -> AnalysisInputs:
         d[site] = cap["deflection"] * invols
         z[site] = cap["zsensor"] * zscale
         ao[site] = cap["ao"]
-        fc = reader[f"approach/{site}/force_curve"]
+        fc = reader[cap.attrs.get("force_curve") or f"approach/{site}/force_curve"]
         ext = slice(int(fc.attrs["extend_start"]), int(fc.attrs["extend_stop"]))
         curves[site] = (fc["z"][ext], fc["deflection"][ext] * invols)
     a = cfg["analysis"]

@@ -25,6 +25,7 @@ from spmdaq.miic import (
     estimate_frequency_response,
 )
 from spmdaq.plans.msg import Plan, msg
+from spmdaq.plans.resume import ResumeState
 from spmdaq.signals import band_limited_white_noise, design_excitation
 
 BOTH = ("deflection", "zsensor")
@@ -59,6 +60,7 @@ class ForceCurve:
     deflection_volts: np.ndarray  # V
     extend_start: int  # index where the extension (re-approach) begins
     extend_stop: int  # index where it ends (the most extended point)
+    group: str = ""  # where the record keeps it
 
     @property
     def extension(self) -> slice:
@@ -70,6 +72,7 @@ class MeasurementResult:
     calibration: Calibration
     excitation: Any
     miic_steps: list[Step] = field(default_factory=list)
+    miic_recorded: list[dict] = field(default_factory=list)  # trials of an earlier session
     miic_verdict: str = ""
     drive: np.ndarray | None = None  # V, one copy of the converged drive
     force_curves: dict[str, ForceCurve] = field(default_factory=dict)
@@ -133,7 +136,8 @@ def approach(site: str, cfg: dict, latency: int, group: str | None = None) -> Pl
                                f"{cfg['measure']['normal_load'] * 1e9:g} nm setpoint within "
                                f"{a['max_travel'] * 1e6:g} um of travel")
     curve = yield from force_curve(site, cfg, latency)
-    yield msg("record", f"{group}/force_curve", {"ao": curve.ao, "z": curve.z,
+    curve.group = f"{group}/force_curve"
+    yield msg("record", curve.group, {"ao": curve.ao, "z": curve.z,
                                 "deflection": curve.deflection_volts},
               attrs={"extend_start": curve.extend_start, "extend_stop": curve.extend_stop,
                      "site": site},
@@ -142,9 +146,15 @@ def approach(site: str, cfg: dict, latency: int, group: str | None = None) -> Pl
     return curve
 
 
-def calibrate(cfg: dict, latency: int) -> Plan:
+def calibrate(cfg: dict, latency: int, resume: ResumeState | None = None) -> Plan:
     """Deflection sensitivity on sapphire, then the thermal-noise spring constant."""
     c = cfg["calibration"]
+    resume = resume or ResumeState()
+    if resume.calibration is not None:
+        a = resume.calibration
+        yield msg("progress", "step", "calibration: taken from the record (resumed run)")
+        return Calibration(float(a["spring_constant"]), float(a["invols_nm_per_volt"]),
+                           str(a["source"]))
     if c["skip"]:
         result = Calibration(c["spring_constant"], c["invols_nm_per_volt"], "configured")
         yield msg("record", "calibration", {}, attrs={
@@ -153,7 +163,8 @@ def calibrate(cfg: dict, latency: int) -> Plan:
         return result
     yield msg("progress", "step", "calibration: deflection sensitivity on sapphire")
     yield msg("move_to", "sapphire")
-    curve = yield from approach("sapphire", cfg, latency, group="calibration/sapphire")
+    curve = yield from approach("sapphire", cfg, latency,
+                                group=resume.group("calibration/sapphire"))
     ext = curve.extension
     inv = cal.invols_from_force_curve(curve.z[ext], curve.deflection_volts[ext])
     yield msg("retract", cfg["approach"]["retract_distance"])
@@ -189,8 +200,11 @@ def park(hold: float, cfg: dict) -> Plan:
     yield msg("run", ramp(hold, 0.0, n), ("deflection",))
 
 
-def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int) -> Plan:
-    """MIIC on the current site: probe, then iterate Eq. 1 until converged."""
+def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int,
+          resume: ResumeState | None = None) -> Plan:
+    """MIIC on the current site: probe, then iterate Eq. 1 until converged. A resumed run
+    reuses the recorded probe and goes on from the last recorded drive."""
+    resume = resume or ResumeState()
     p = _params(cfg)
     ex, mi = cfg["excitation"], cfg["miic"]
     exc = design_excitation(sample_rate=p["fs"], duration=ex["duration"],
@@ -216,25 +230,35 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
                 "excitation.rms")
         return z
 
-    yield msg("progress", "step", "MIIC: probing the scanner with broadband noise")
-    probe = band_limited_white_noise(L, p["fs"], ex["cutoff_hz"], mi["probe_rms"],
-                                     p["seed"] + 1)
-    z_probe = yield from measure(probe, 0.0)
-    response = estimate_frequency_response(probe, z_probe, copies=p["copies"],
-                                           sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"])
-    choice = choose_alpha(response, zd)
-    yield msg("record", "miic/probe", {"drive": probe, "response": z_probe},
-              attrs={"alpha": choice.alpha, "dc_input": choice.dc_input,
-                     "dc_gain": choice.dc_gain, "peak_gain": choice.peak_gain},
-              units={"drive": "V", "response": "m"})
+    if resume.probe is not None:
+        a = resume.probe
+        alpha, dc_input, dc_gain = float(a["alpha"]), float(a["dc_input"]), float(a["dc_gain"])
+        hold = 0.0
+        yield msg("progress", "step", f"MIIC: going on from recorded trial "
+                  f"{resume.next_iteration - 1} (resumed run)")
+    else:
+        yield msg("progress", "step", "MIIC: probing the scanner with broadband noise")
+        probe = band_limited_white_noise(L, p["fs"], ex["cutoff_hz"], mi["probe_rms"],
+                                         p["seed"] + 1)
+        z_probe = yield from measure(probe, 0.0)
+        response = estimate_frequency_response(probe, z_probe, copies=p["copies"],
+                                               sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"])
+        choice = choose_alpha(response, zd)
+        alpha, dc_input, dc_gain = choice.alpha, choice.dc_input, choice.dc_gain
+        yield msg("record", "miic/probe", {"drive": probe, "response": z_probe},
+                  attrs={"alpha": choice.alpha, "dc_input": choice.dc_input,
+                         "dc_gain": choice.dc_gain, "peak_gain": choice.peak_gain},
+                  units={"drive": "V", "response": "m"})
+        hold = probe[TAIL - 1]
     lim = cfg["measure"]
     learner = MiicLearner(zd, sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"],
-                          alpha=choice.alpha, dc_input=choice.dc_input,
-                          dc_gain=choice.dc_gain, ao_limits=(lim["ao_min"], lim["ao_max"]),
+                          alpha=alpha, dc_input=dc_input, dc_gain=dc_gain,
+                          ao_limits=(lim["ao_min"], lim["ao_max"]),
                           copies=p["copies"], target_error=mi["target_error"],
-                          max_iterations=mi["max_iterations"])
+                          max_iterations=mi["max_iterations"],
+                          initial_input=resume.last_drive,
+                          first_iteration=resume.next_iteration)
     u = learner.first_input()
-    hold = probe[TAIL - 1]
     verdict = "iteration_limit"
     while True:
         z = yield from measure(u, hold)
@@ -276,30 +300,63 @@ def play(site: str, cfg: dict, result: MeasurementResult) -> Plan:
     arrays = {"ao": ao, "deflection": capture.volts["deflection"],
               "zsensor": capture.volts["zsensor"]}
     result.captures[site] = arrays
-    yield msg("record", f"capture/{site}", arrays, attrs={**lay, "site": site,
-                                                         "first_counter": capture.first_counter},
+    curve = result.force_curves.get(site)
+    yield msg("record", f"capture/{site}", arrays,
+              attrs={**lay, "site": site, "first_counter": capture.first_counter,
+                     "force_curve": curve.group if curve is not None else ""},
               units={"ao": "V", "deflection": "V", "zsensor": "V"})
     yield msg("checkpoint", f"capture_{site}")
     yield from park(ao[-1], cfg)
 
 
-def broadband_measurement(cfg: dict) -> Plan:
-    """The whole sequence; returns a MeasurementResult."""
+def _restore_site(site: str, resume: ResumeState, result: MeasurementResult) -> None:
+    """Put a capture and its force curve from the record into the result (resumed run)."""
+    cap = resume.captures[site]
+    attrs = cap["attrs"]
+    result.captures[site] = {k: np.asarray(cap[k]) for k in ("ao", "deflection", "zsensor")}
+    result.layout = {k: int(attrs[k]) for k in ("preroll", "copy_length", "copies", "latency",
+                                                  "tail")}
+    fc = resume.force_curves[site]
+    result.force_curves[site] = ForceCurve(
+        site, np.asarray(fc["ao"]), np.asarray(fc["z"]), np.asarray(fc["deflection"]),
+        int(fc["attrs"]["extend_start"]), int(fc["attrs"]["extend_stop"]),
+        str(attrs.get("force_curve", "")))
+    if result.drive is None:
+        lay = result.layout
+        result.drive = result.captures[site]["ao"][lay["preroll"]:lay["preroll"]
+                                                   + lay["copy_length"]]
+
+
+def broadband_measurement(cfg: dict, resume: ResumeState | None = None) -> Plan:
+    """The whole sequence; returns a MeasurementResult. With `resume`, what the record of an
+    interrupted run already holds is taken from it and the rest is done."""
+    resume = resume or ResumeState()
     yield msg("reset", cfg["measure"]["seed"])
     info = yield msg("identify")
     latency = info.latency_samples
-    calib = yield from calibrate(cfg, latency)
+    calib = yield from calibrate(cfg, latency, resume)
     result = MeasurementResult(calib, None)
-    yield msg("progress", "step", "approach on PDMS")
-    result.force_curves["pdms"] = yield from approach("pdms", cfg, latency)
-    hold = yield from learn(cfg, calib, result, latency)
-    yield from park(hold, cfg)
-    yield msg("progress", "step", "playing the converged drive on PDMS")
-    yield from play("pdms", cfg, result)
-    yield msg("retract", cfg["approach"]["retract_distance"])
+    result.miic_recorded = resume.miic_metrics
+    if "pdms" in resume.captures:
+        _restore_site("pdms", resume, result)
+        last = resume.miic_metrics[-1] if resume.miic_metrics else {}
+        result.miic_verdict = str(last.get("verdict", "restored"))
+    else:
+        yield msg("progress", "step", "approach on PDMS")
+        result.force_curves["pdms"] = yield from approach(
+            "pdms", cfg, latency, group=resume.group("approach/pdms"))
+        hold = yield from learn(cfg, calib, result, latency, resume)
+        yield from park(hold, cfg)
+        yield msg("progress", "step", "playing the converged drive on PDMS")
+        yield from play("pdms", cfg, result)
+        yield msg("retract", cfg["approach"]["retract_distance"])
+    if "sapphire" in resume.captures:
+        _restore_site("sapphire", resume, result)
+        return result
     yield msg("progress", "step", "stage to the sapphire reference")
     yield msg("move_to", "sapphire")
-    result.force_curves["sapphire"] = yield from approach("sapphire", cfg, latency)
+    result.force_curves["sapphire"] = yield from approach(
+        "sapphire", cfg, latency, group=resume.group("approach/sapphire"))
     yield msg("progress", "step", "playing the same drive on sapphire")
     yield from play("sapphire", cfg, result)
     yield msg("retract", cfg["approach"]["retract_distance"])

@@ -1,0 +1,62 @@
+"""`spmdaq measure --resume run.h5` continues a run interrupted between steps."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from spmdaq.record import open_record
+
+SEED_TABLE = (9.11e-6, [-2.08e-6, -1.53e-6, -1.51e-6, -2.37e-6],
+              [25.28e-3, 2.90e-3, 0.47e-3, 0.05e-3])
+
+
+def measure(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "spmdaq", "measure", *args],
+                          capture_output=True, text=True, timeout=600)
+
+
+def check_result(out: dict) -> None:
+    j0, ji, tau = SEED_TABLE
+    t = np.array(out["creep"]["t"])
+    truth = j0 + (np.array(ji) * np.exp(-t[:, None] / np.array(tau))).sum(1)
+    assert np.max(np.abs(np.array(out["creep"]["J"]) / truth - 1)) < 0.03
+    assert out["moduli"]["relaxed"] == pytest.approx(1 / j0, rel=0.03)
+
+
+@pytest.mark.parametrize(("die_at", "redone"), [(6_500_000, "approach_sapphire_2"),
+                                                (4_000_000, "approach_pdms_2")])
+def test_resume_after_the_target_died(tmp_path, die_at, redone):
+    cfg = tmp_path / "faults.toml"
+    cfg.write_text(f"[faults]\ndie_at_sample = {die_at}\n")
+    rec = tmp_path / "run.h5"
+    first = measure("--config", str(cfg), "--out", str(rec))
+    assert first.returncode == 1, first.stderr[-2000:]
+    before = open_record(rec)
+    assert not before.complete
+    done_before = before.steps
+    arrays_before = {g: before[g] for g in before.groups() if g.startswith("miic/iteration")}
+
+    second = measure("--resume", str(rec), "--json", str(tmp_path / "out.json"))
+    assert second.returncode == 0, second.stderr[-3000:]
+    after = open_record(rec)
+    assert after.complete
+    assert after.steps[:len(done_before)] == done_before  # nothing recorded was redone
+    assert redone in after.steps
+    for group, data in arrays_before.items():  # nor changed
+        np.testing.assert_array_equal(after[group]["drive"], data["drive"])
+    out = json.loads((tmp_path / "out.json").read_text())
+    check_result(out)
+
+
+def test_resume_refuses_a_complete_record(tmp_path):
+    rec = tmp_path / "run.h5"
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[excitation]\nduration = 0.5\n[calibration]\nthermal_duration = 1.0\n")
+    assert measure("--config", str(cfg), "--out", str(rec)).returncode == 0
+    again = measure("--resume", str(rec))
+    assert again.returncode == 1 and "complete run record" in again.stderr
