@@ -92,6 +92,7 @@ SCHEMA: dict[str, _Rule] = {
     "faults.drop_rate": ("float", lambda v: 0 <= v < 1, "between 0 and 1"),
     "faults.stall_at_sample": ("int", lambda v: v >= -1, ">= -1 (-1 = never)"),
     "faults.stall_seconds": ("float", _non_negative, ">= 0 s"),
+    "faults.stall_every_samples": ("int", lambda v: v == -1 or v > 0, "> 0, or -1 = once"),
     "faults.die_at_sample": ("int", lambda v: v >= -1, ">= -1 (-1 = never)"),
     "faults.disconnect_at_sample": ("int", lambda v: v >= -1, ">= -1 (-1 = never)"),
     "faults.stage_fault_at_motion": ("int", lambda v: v >= -1 and v != 0, ">= 1, or -1 = never"),

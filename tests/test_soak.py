@@ -13,7 +13,9 @@ from __future__ import annotations
 import os
 import random
 import struct
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -227,11 +229,18 @@ def test_soak_random_and_mutated_frames():
 
 def test_soak_realtime_stream():
     seconds = float(os.environ.get("SPMDAQ_SOAK_SECONDS", "600"))
-    rate = 25e3  # CONFIGURE at <= 20 kHz hits the INTERNAL bug (see test_fuzz)
+    rate = 25e3
+    # injected faults: the target freezes for 40 ms every 200 000 samples (8 s); its output
+    # FIFO lead and the host's 2 s of queued AO must carry the stream through every stall
+    stall_every, stall_s = 200_000, 0.04
+    faults = Path(tempfile.mkdtemp()) / "stalls.toml"
+    faults.write_text(f"[faults]\nstall_at_sample = {stall_every}\nstall_seconds = {stall_s}\n"
+                      f"stall_every_samples = {stall_every}\n")
     chunk = 5000  # AO samples per write (0.25 s)
     lead = 2 * int(rate)  # keep 2 s of AO queued ahead of what came back
     amp, freq = 0.5, 37.0  # V, Hz: slew 0.5 * 2 pi * 37 / 20e3 = 6 mV/sample
-    with emulate("--tcp", "127.0.0.1:0", "--clock", "realtime") as (url, proc):
+    with emulate("--tcp", "127.0.0.1:0", "--clock", "realtime", "--config",
+                 str(faults)) as (url, proc):
         dev = spmdaq.open(url)
         try:
             dev.reset(seed=1)
@@ -277,7 +286,9 @@ def test_soak_realtime_stream():
             assert proc.poll() is None
         finally:
             dev.close()
-    print(f"\nrealtime stream: {seconds:g} s asked, {elapsed:.1f} s run at {rate:g} Hz; "
+    stalls = captured // stall_every
+    print(f"\nrealtime stream: {seconds:g} s asked, {elapsed:.1f} s run at {rate:g} Hz, "
+          f"{stalls} injected stalls of {stall_s * 1e3:g} ms; "
           f"AO written {written}, AI received {received}, samples_captured {captured}, "
           f"counters {start}..{next_counter - 1}, lost {captured - received}, "
           f"extra {len(extra.volts['deflection'])}, state {st.state.name}")

@@ -24,6 +24,8 @@ class FaultInjector:
         self.drop = config["faults.drop_rate"]
         self.stall_at = config["faults.stall_at_sample"]
         self.stall_seconds = config["faults.stall_seconds"]
+        self.stall_every = config["faults.stall_every_samples"]
+        self.stalls = 0
         self.die_at = config["faults.die_at_sample"]
         self.disconnect_at = config["faults.disconnect_at_sample"]
         self.stage_fault_at = config["faults.stage_fault_at_motion"]
@@ -56,7 +58,10 @@ class FaultInjector:
             self.died = True
             os._exit(DIE_EXIT_CODE)  # a target that dies: no cleanup, no goodbye
         if 0 <= self.stall_at <= counter and not self.stalled:
-            self.stalled = True
+            self.stalled = self.stall_every < 0
+            if self.stall_every > 0:
+                self.stall_at = counter + self.stall_every
+            self.stalls += 1
             time.sleep(self.stall_seconds)
         if 0 <= self.disconnect_at <= counter and not self.disconnected:
             self.disconnected = True
