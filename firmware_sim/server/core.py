@@ -447,15 +447,19 @@ class TargetCore:
                 return True
             return False
 
+    def _end_run_locked(self) -> None:
+        """Ask a running task to stop and wait for it, letting go of the lock meanwhile."""
+        self.stop_requested = True
+        self.cond.notify_all()
+        self.lock.release()
+        try:
+            self._join_run(timeout=30.0)
+        finally:
+            self.lock.acquire()
+
     def _stop(self, msg: Stop, conn: Connection) -> StopReply:
         if self.state == TargetState.RUNNING:
-            self.stop_requested = True
-            self.cond.notify_all()
-            self.lock.release()
-            try:
-                self._join_run(timeout=30.0)
-            finally:
-                self.lock.acquire()
+            self._end_run_locked()
         elif self.state == TargetState.ARMED:
             self.state = TargetState.LOADED if self.waveform is not None else TargetState.IDLE
         return StopReply(self.state, self.engine.sample_counter, self.captured)
@@ -502,13 +506,7 @@ class TargetCore:
 
     def _reset(self, msg: Reset, conn: Connection) -> ResetReply:
         if self.state == TargetState.RUNNING:
-            self.stop_requested = True
-            self.cond.notify_all()
-            self.lock.release()
-            try:
-                self._join_run(timeout=30.0)
-            finally:
-                self.lock.acquire()
+            self._end_run_locked()
         with self._engine_free():
             self.engine.reset(msg.seed)
         self._clear_all()
