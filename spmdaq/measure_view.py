@@ -43,6 +43,7 @@ class MeasureView:
     def __exit__(self, *exc) -> None:
         self.live.update(self._render())
         self.live.__exit__(*exc)
+        self.console.line()  # the summary line that follows starts on a line of its own
 
     def __call__(self, kind: str, payload: Any) -> None:
         if kind == "step":
