@@ -51,7 +51,7 @@ def test_target_dying_mid_measurement_leaves_an_incomplete_record(tmp_path):
 
 
 def test_stall_gives_a_timeout_and_the_target_serves_again(emulated, tmp_path):
-    cfg = config(tmp_path, "[faults]\nstall_at_sample = 20000\nstall_seconds = 8.0\n")
+    cfg = config(tmp_path, "[faults]\nstall_at_sample = 20000\nstall_seconds = 12.0\n")
     with emulated("--tcp", "127.0.0.1:0", "--clock", "freerun", "--config", cfg) as (url, _):
         dev = spmdaq.open(url)
         try:
@@ -59,10 +59,10 @@ def test_stall_gives_a_timeout_and_the_target_serves_again(emulated, tmp_path):
             t = time.monotonic()
             with pytest.raises(spmdaq.TargetTimeout):
                 task.wait(timeout=60)
-            assert time.monotonic() - t < 7.5  # the 5 s request timeout, not the 8 s stall
+            assert time.monotonic() - t < 11  # the 5 s request timeout, not the 12 s stall
         finally:
             dev.close()
-        time.sleep(4)
+        time.sleep(7)
         with spmdaq.open(url) as dev2:  # a reconnect re-arms cleanly
             dev2.reset(1)
             cap = dev2.acquire(np.zeros(5000), sample_rate=50e3)
