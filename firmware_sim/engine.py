@@ -17,6 +17,7 @@ import numpy as np
 from firmware_sim.config import Config
 from firmware_sim.plant import Plant
 from firmware_sim.plant.model import PlantOutput, concat_outputs
+from firmware_sim.sites import check_site
 
 
 @dataclass
@@ -164,8 +165,13 @@ class Engine:
         self.timing = TimingStats(block_period=self.block_size / self.sample_rate)
 
     def set_sample_rate(self, rate: float) -> None:
-        """Re-derive the plant's discrete coefficients for a new sample rate; state is kept."""
-        self.config = self.config.replace(**{"daq.sample_rate": float(rate)})
+        """Re-derive the plant's discrete coefficients for a new sample rate; state is kept.
+
+        Any rate the target's clock produces is taken (CONFIGURE checks it): as on a real DAQ,
+        plant modes above Nyquist then alias (the plant's discretisation is exact at any rate).
+        The configuration file's own Nyquist rule is for `daq.sample_rate` at power-up only.
+        """
+        self.config = Config({**self.config, "daq.sample_rate": float(rate)})
         self.sample_rate = self.config["daq.sample_rate"]
         self.plant.config = self.config
         self.plant._params.clear()
@@ -212,13 +218,17 @@ class Engine:
         out, _ = self._blocks(n, lambda i0, i1: np.full(i1 - i0, hold), **stage)
         return out
 
-    def move_stage_z(self, target: float, *, stop_deflection: float = np.inf,
+    def move_stage_z(self, target: float, *, stop_volts: float = np.inf,
                      timeout: float = 60.0) -> PlantOutput:
         """Drive the coarse z motor to `target` (m) at the configured speed.
 
-        Moving up, the motor stops early once the measured deflection reaches
-        `stop_deflection` (m). Gives up after `timeout` seconds of sample time.
+        Moving up, the motor stops early once the deflection input (AI channel 0) reads
+        `stop_volts` (V): the volts a controller compares, never metres. Gives up after
+        `timeout` seconds of sample time.
         """
+        # the emulated signal chain: the input reads measured deflection / invols, so it
+        # reaches stop_volts when the measured deflection reaches stop_volts * invols
+        stop_deflection = stop_volts * self.config["cantilever.invols_nm_per_volt"] * 1e-9
         speed = self.config["stage.z_speed"]
         velocity = speed if target > self.plant.stage_z else -speed
         distance = abs(target - self.plant.stage_z)
@@ -231,7 +241,19 @@ class Engine:
         """Lateral move to another site; takes `stage.move_time`. Retract before calling."""
         if self.plant.in_contact:
             raise RuntimeError("retract before moving to another site")
-        self.plant._site_params(site)  # refuse an unknown site before moving
+        check_site(self.config, site)  # refuse an unknown site before moving
         out = self.hold(int(round(self.config["stage.move_time"] * self.sample_rate)))
         self.plant.set_site(site)
+        return out
+
+    def move_xy(self, x: float, y: float) -> PlantOutput:
+        """Fine lateral move to (x, y) m in the current site's coordinates, at
+        `stage.xy_speed` (the longer axis sets the time). Retract before calling."""
+        if self.plant.in_contact:
+            raise RuntimeError("retract before moving laterally")
+        x0, y0 = self.plant.xy
+        distance = max(abs(x - x0), abs(y - y0))
+        out = self.hold(int(np.ceil(distance / self.config["stage.xy_speed"]
+                                    * self.sample_rate)))
+        self.plant.set_xy(x, y)
         return out

@@ -34,10 +34,15 @@ OP_RETRACT = 0x03
 OP_APPROACH = 0x04
 OP_CLEAR_FAULT = 0x05
 OP_TRIGGER = 0x06  # set the controller's TTL output (wired to the DAQ trigger input)
+OP_MOVE_XY = 0x07  # fine lateral move within the current site (maps)
+OP_POSITION = 0x08  # lateral position query
+OP_SITE_NAME = 0x09  # the name of a site code, 3 bytes at a time
 # reply types (byte 0 of a reply frame)
 REPLY_ACK = 0x80
 REPLY_DONE = 0x81
 REPLY_STATUS = 0x82
+REPLY_POSITION = 0x83
+REPLY_SITE_NAME = 0x84
 REPLY_FAULT = 0x8F
 
 # status flag bits (low nibble of status byte 2; the high nibble is the site code)
@@ -47,8 +52,10 @@ FLAG_FAULT = 0x04
 # DONE result bits
 RESULT_SETPOINT_REACHED = 0x01
 
-SITE_CODES = {"pdms": 0, "sapphire": 1}
+SITE_CODES = {"pdms": 0, "sapphire": 1}  # the default sites; a backend's sites() says more
 SITE_UNKNOWN = 0xF
+MAX_SITES = 15  # site codes 0..14 fit the status reply's nibble
+XY_LIMIT = 2**23 - 1  # nm, int24 lateral coordinates
 
 # fault codes; below LATCHING_FAULTS a command is refused and nothing latches
 FAULT_MALFORMED = 0x01
@@ -66,7 +73,7 @@ FAULT_OVERTEMPERATURE = 0x23
 
 APPROACH_TRAVEL_UNIT = 100e-9  # m per count of the approach's uint16 max-travel field
 _LENGTHS = {OP_STATUS: 2, OP_MOVE_TO_SITE: 3, OP_RETRACT: 6, OP_APPROACH: 8, OP_CLEAR_FAULT: 2,
-            OP_TRIGGER: 4}
+            OP_TRIGGER: 4, OP_MOVE_XY: 8, OP_POSITION: 2, OP_SITE_NAME: 4}
 
 
 class StageBackend(Protocol):
@@ -85,13 +92,19 @@ class StageBackend(Protocol):
         """Move the coarse z motor down by `distance` (m, > 0)."""
 
     def approach(self, setpoint: float, max_travel: float) -> bool:
-        """Move up until the deflection reaches `setpoint` (m) or `max_travel` (m) is used.
+        """Move up until the deflection signal reaches `setpoint` (V, as the DAQ's deflection
+        input reads it) or `max_travel` (m) is used. The controller knows volts, not metres:
+        the host converts its load with its own calibrated sensitivity.
 
         Returns True if the setpoint was reached.
         """
 
     def status(self) -> dict[str, Any]:
-        """Keys: site (str), stage_z (m), in_contact (bool), fault (int code, 0 for none)."""
+        """Keys: site (str), stage_z (m), in_contact (bool), fault (int code, 0 for none);
+        optional x, y (m, lateral position within the site)."""
+
+    # Optional: `sites() -> list[str]` (site code = index; default pdms, sapphire) and
+    # `move_xy(x, y)` (m, fine lateral move within the current site, only when retracted).
 
 
 class StageBackendError(RuntimeError):
@@ -100,6 +113,17 @@ class StageBackendError(RuntimeError):
     def __init__(self, code: int, message: str = ""):
         super().__init__(message or f"stage fault {code:#04x}")
         self.code = code
+
+
+def _int24(b: bytes) -> int:
+    """A little-endian signed 24-bit integer."""
+    return int.from_bytes(b, "little", signed=True)
+
+
+def _pack24(metres: float) -> bytes:
+    """Metres as int24 nanometres, little-endian, saturated."""
+    nm = max(-XY_LIMIT - 1, min(XY_LIMIT, int(round(metres * 1e9))))
+    return nm.to_bytes(3, "little", signed=True)
 
 
 def _nm(metres: float) -> int:
@@ -192,27 +216,37 @@ class StageNode:
             self._clear_fault(seq)
         elif op == OP_TRIGGER:
             self._trigger(seq, data[2], data[3])
+        elif op == OP_POSITION:
+            self._reply_position(seq)
+        elif op == OP_SITE_NAME:
+            self._reply_site_name(seq, data[2], data[3])
         else:
             self._start_motion(op, seq, data[2:])
 
     def _decode_motion(self, op: int, args: bytes) -> tuple[Callable[[], Any], str] | None:
         backend = self.backend
         if op == OP_MOVE_TO_SITE:
-            names = {code: name for name, code in SITE_CODES.items()}
-            if args[0] not in names:
+            names = self.site_names()
+            if args[0] >= len(names):
                 return None
             site = names[args[0]]
             return (lambda: backend.move_to_site(site)), f"move_to_site({site})"
+        if op == OP_MOVE_XY:
+            move_xy = getattr(backend, "move_xy", None)
+            if move_xy is None:
+                return None
+            x, y = _int24(args[0:3]), _int24(args[3:6])
+            return (lambda: move_xy(x / 1e9, y / 1e9)), f"move_xy({x} nm, {y} nm)"
         if op == OP_RETRACT:
             (nm,) = struct.unpack("<i", args)
             if nm <= 0:
                 return None
             return (lambda: backend.retract(nm / 1e9)), f"retract({nm} nm)"
-        pm, counts = struct.unpack("<iH", args)
-        if pm <= 0 or counts == 0:
+        uv, counts = struct.unpack("<iH", args)
+        if uv <= 0 or counts == 0:
             return None
         travel = counts * APPROACH_TRAVEL_UNIT
-        return (lambda: backend.approach(pm / 1e12, travel)), f"approach({pm} pm, {travel} m)"
+        return (lambda: backend.approach(uv / 1e6, travel)), f"approach({uv} uV, {travel} m)"
 
     def _start_motion(self, op: int, seq: int, args: bytes) -> None:
         decoded = self._decode_motion(op, args)
@@ -230,7 +264,7 @@ class StageNode:
             refusal = (FAULT_SHUTTING_DOWN if self._closing else
                        self._fault or int(status.get("fault", 0)) & 0xFF or
                        (FAULT_BUSY if self._busy else 0))
-            if not refusal and op == OP_MOVE_TO_SITE and status.get("in_contact"):
+            if not refusal and op in (OP_MOVE_TO_SITE, OP_MOVE_XY) and status.get("in_contact"):
                 refusal = FAULT_NOT_RETRACTED
             if not refusal:
                 self._busy = True
@@ -271,7 +305,8 @@ class StageNode:
     def _reply_status(self, seq: int) -> None:
         try:
             status = self.backend.status()
-            site = SITE_CODES.get(status["site"], SITE_UNKNOWN)
+            names = self.site_names()
+            site = names.index(status["site"]) if status["site"] in names else SITE_UNKNOWN
             stage_z = float(status["stage_z"])
             in_contact = bool(status["in_contact"])
             backend_fault = int(status.get("fault", 0)) & 0xFF
@@ -285,6 +320,35 @@ class StageNode:
                      | (FLAG_FAULT if fault else 0))
         self._reply(REPLY_STATUS, seq, struct.pack("<BBi", site << 4 | flags, fault,
                                                    _nm(stage_z)))
+
+    def site_names(self) -> list[str]:
+        """The site names by code: the backend's `sites()` or the default pdms, sapphire."""
+        sites = getattr(self.backend, "sites", None)
+        names = list(sites()) if sites is not None else list(SITE_CODES)
+        return names[:MAX_SITES]
+
+    def _reply_position(self, seq: int) -> None:
+        try:
+            status = self.backend.status()
+            x, y = float(status.get("x", 0.0)), float(status.get("y", 0.0))
+        except Exception:
+            log.exception("stage backend status failed")
+            self._reply_fault(seq, OP_POSITION, FAULT_BACKEND)
+            return
+        self._reply(REPLY_POSITION, seq, _pack24(x) + _pack24(y))
+
+    def _reply_site_name(self, seq: int, code: int, chunk: int) -> None:
+        try:
+            names = self.site_names()
+        except Exception:
+            log.exception("stage backend sites failed")
+            self._reply_fault(seq, OP_SITE_NAME, FAULT_BACKEND)
+            return
+        if code >= len(names):
+            self._reply_fault(seq, OP_SITE_NAME, FAULT_BAD_ARGUMENT)
+            return
+        raw = names[code].encode("utf-8")[3 * chunk:3 * chunk + 3].ljust(3, b"\0")
+        self._reply(REPLY_SITE_NAME, seq, bytes([code, len(names), chunk]) + raw)
 
     def _trigger(self, seq: int, line: int, level: int) -> None:
         set_line = getattr(self.backend, "set_trigger_line", None)

@@ -31,12 +31,15 @@ __all__ = [
     "InvolsFit",
     "ThermalFit",
     "contact_point",
+    "contact_point_std",
     "default_thermal_band",
     "extension_start",
     "force_curve_waveform",
     "invols_from_force_curve",
     "sho_mean_square",
     "sho_psd",
+    "snap_in_contact",
+    "thermal_fit_std",
     "thermal_spring_constant",
 ]
 
@@ -52,6 +55,10 @@ BUTT_JASCHKE_OPTICAL_LEVER = 0.817
 #: Welch segments are the power of two nearest to sample_rate / THERMAL_BIN_HZ samples, i.e.
 #: bins of about this width (Hz): fine against any cantilever linewidth f0/Q of interest here.
 THERMAL_BIN_HZ = 12.0
+
+#: Order of the Butterworth anti-alias filter `thermal_spring_constant(ai_filter_hz=...)`
+#: divides out (the emulator's `daq.ai_filter_hz` filter; a real card's from its datasheet).
+AI_FILTER_ORDER = 4
 
 #: Whittle (maximum-likelihood) refinement: reweighted least-squares passes at most.
 WHITTLE_ITERATIONS = 8
@@ -193,7 +200,8 @@ def _fit_sho(freq: np.ndarray, psd: np.ndarray, f0: float, q: float, floor: floa
 def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, temperature: float,
                             *, correction: float = 1.0,
                             band: tuple[float, float] | None = None,
-                            segment_length: int | None = None) -> ThermalFit:
+                            segment_length: int | None = None,
+                            ai_filter_hz: float = 0.0) -> ThermalFit:
     """Spring constant (N/m) from the thermal motion of the free cantilever.
 
     deflection_m: deflection record in m (sensor volts x invols), tip out of contact;
@@ -202,7 +210,10 @@ def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, tempera
     sensitivity, as the emulator's; `BUTT_JASCHKE_OPTICAL_LEVER` = 0.817 for a rectangular
     beam read by an optical lever calibrated by a force curve);
     band: (f_lo, f_hi) Hz of the fit, default `default_thermal_band` around the PSD peak;
-    segment_length: Welch segment in samples (Hann, half overlap), default bins of ~12 Hz.
+    segment_length: Welch segment in samples (Hann, half overlap), default bins of ~12 Hz;
+    ai_filter_hz: corner (Hz) of the AI chain's anti-alias filter, a 4th-order Butterworth
+    (0: none); the PSD is divided by its |H(f)|^2 = 1 / (1 + (f/fc)^8) before the fit, so
+    a resonance near the corner is not under-read (k over-read).
     """
     x = np.asarray(deflection_m, dtype=np.float64)
     if x.ndim != 1 or x.size < 256:
@@ -226,6 +237,8 @@ def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, tempera
 
     freq, psd = scipy.signal.welch(x, fs=fs, window="hann", nperseg=nper, noverlap=noverlap,
                                    detrend="constant", scaling="density")
+    if ai_filter_hz and ai_filter_hz > 0:
+        psd = psd * (1.0 + (freq / float(ai_filter_hz)) ** (2 * AI_FILTER_ORDER))
     n_avg = 1 + (x.size - nper) // (nper - noverlap)
     f_peak, q0, floor0 = _peak_start(freq, psd)
     if band is None:
@@ -277,8 +290,8 @@ def _smooth_ramp(n: int, corner_fraction: float) -> np.ndarray:
 
 
 def force_curve_waveform(sample_rate: float, *, retract_volts: float, duration: float,
-                         corner_fraction: float = 0.1, overshoot_volts: float = 0.0
-                         ) -> np.ndarray:
+                         corner_fraction: float = 0.1, overshoot_volts: float = 0.0,
+                         dwell: float = 0.0) -> np.ndarray:
     """AO volts of one force curve: 0 V -> -retract_volts (retract: the sample moves away and
     the tip loses contact) -> 0 V (extension: re-approach, the half to analyse).
 
@@ -291,6 +304,12 @@ def force_curve_waveform(sample_rate: float, *, retract_volts: float, duration: 
     corner_fraction (0 .. 0.5) of each ramp at both ends, so the AO starts and ends at rest and
     turns round smoothly. sample_rate in S/s, duration in s, retract_volts > 0 in V.
     The extension half starts at `extension_start`.
+
+    `dwell` (s, default 0) holds the AO at -retract_volts between the retract and the
+    extension (added to `duration`): a viscoelastic surface recovers from its indent with
+    its retardation times after the pull-off, so an extension that starts at once meets a
+    surface still depressed and reads the contact point late (by ~9 nm for a cone 180 nm deep
+    in the seed's PDMS). A dwell of a few of the slowest retardation times lets it recover.
     """
     fs = float(sample_rate)
     if not np.isfinite(fs) or fs <= 0:
@@ -302,6 +321,9 @@ def force_curve_waveform(sample_rate: float, *, retract_volts: float, duration: 
     n = int(round(float(duration) * fs))
     if n < 8:
         raise ValueError(f"duration {duration!r} s gives fewer than 8 samples")
+    if not np.isfinite(dwell) or dwell < 0:
+        raise ValueError(f"dwell must be >= 0 s, got {dwell!r}")
+    hold = np.full(int(round(float(dwell) * fs)), -float(retract_volts))
     if overshoot_volts > 0:
         r, o = float(retract_volts), float(overshoot_volts)
         travel = 2 * (r + o)
@@ -311,11 +333,11 @@ def force_curve_waveform(sample_rate: float, *, retract_volts: float, duration: 
         down = -r * _smooth_ramp(n1 + 1, corner_fraction)
         up = -r + (r + o) * _smooth_ramp(n2 + 1, corner_fraction)
         back = o * (1.0 - _smooth_ramp(n3 + 1, corner_fraction))
-        return np.concatenate([down, up[1:], back[1:]]) + 0.0
+        return np.concatenate([down, hold, up[1:], back[1:]]) + 0.0
     n_down = n // 2 + 1  # the two ramps share the turnaround sample
     down = -float(retract_volts) * _smooth_ramp(n_down, corner_fraction)
     up = -float(retract_volts) * (1.0 - _smooth_ramp(n - n_down + 1, corner_fraction))
-    return np.concatenate([down, up[1:]]) + 0.0  # + 0.0: no negative zeros
+    return np.concatenate([down, hold, up[1:]]) + 0.0  # + 0.0: no negative zeros
 
 
 def extension_start(ao: ArrayLike, *, latency_samples: int = 0) -> int:
@@ -584,3 +606,119 @@ def invols_from_force_curve(z_m: ArrayLike, deflection_volts: ArrayLike, *,
     return InvolsFit(invols_nm_per_volt=float(1.0 / slope), contact_z=contact.contact_z,
                      r2=r2, n_points=int(np.count_nonzero(sel)),
                      slope_volts_per_nm=float(slope), contact=contact)
+
+
+def contact_point_std(z_m: ArrayLike, deflection_m: ArrayLike, fit: ContactFit) -> float:
+    """Standard uncertainty (m) of `fit.contact_z` from the misfit profile of the onset fit:
+    the half-width of the interval of z_c over which the residual sum of squares rises by
+    one noise variance (RSS_min / n_points) above its minimum, the exponent held at the
+    fitted value and the coefficient re-fitted (Delta chi^2 = 1). Same window and baseline
+    as the fit; z and deflection as given to `contact_point`."""
+    z = np.asarray(z_m, dtype=np.float64)
+    d = np.asarray(deflection_m, dtype=np.float64)
+    lo, hi = fit.fit_range
+    win = (z >= lo) & (z <= hi)
+    zw, dw = z[win], d[win] - fit.baseline(z[win])
+    corrected = fit.model != "linear"
+    rss0, _ = _onset_rss(zw, dw, fit.contact_z, fit.exponent, corrected)
+    target = rss0 + max(rss0 / max(zw.size, 1), 1e-300)
+    span = max(hi - lo, 1e-15)
+    half = []
+    for sign in (-1.0, 1.0):
+        step = 1e-4 * span
+        x = 0.0
+        while step < span:
+            r, _ = _onset_rss(zw, dw, fit.contact_z + sign * (x + step), fit.exponent,
+                              corrected)
+            if r >= target:
+                break
+            x += step
+            step *= 1.5
+        half.append(x + step)
+    return float(min(0.5 * sum(half), span))
+
+
+HANN_ENBW_BINS = 1.5
+HANN_OVERLAP_VARIANCE = 1.056
+
+
+def thermal_fit_std(fit: ThermalFit) -> dict[str, float]:
+    """Relative standard uncertainties of the thermal fit's spring constant, resonance and Q
+    from the Whittle likelihood's Fisher information: each averaged periodogram bin has
+    relative variance 1/K (K Welch averages), so cov(x) = c (J^T J)^-1 / K (c = 1.5 x 1.056
+    for the Hann window's correlated bins and segments) with
+    J = d ln(model) / dx over the fitted bins, x = (ln P0, ln f0, ln Q, B) and
+    k ~ 1 / (P0 f0 Q). Returns {"spring_constant", "resonance_hz", "quality_factor"}."""
+    f = fit.freq_hz
+    amp = fit.amplitude
+    f0, q, b = fit.resonance_hz, fit.quality_factor, fit.white_noise_psd
+    p0 = amp / f0**4
+
+    def model(x):
+        u = f / np.exp(x[1])
+        return np.exp(x[0]) / ((1.0 - u * u) ** 2 + (u / np.exp(x[2])) ** 2) + x[3] * p0
+
+    x = np.array([np.log(p0), np.log(f0), np.log(q), b / p0])
+    m0 = model(x)
+    cols = []
+    for i in range(4):
+        e = np.zeros(4)
+        e[i] = 1e-6
+        cols.append((model(x + e) - model(x - e)) / 2e-6 / m0)
+    jac = np.column_stack(cols)
+    # adjacent Hann bins are not independent (equivalent noise bandwidth 1.5 bins) and
+    # half-overlapping Hann segments are correlated (variance x 1.056)
+    cov = np.linalg.pinv(jac.T @ jac) * (HANN_ENBW_BINS * HANN_OVERLAP_VARIANCE
+                                         / max(fit.n_averages, 1))
+    gk = np.array([-1.0, -1.0, -1.0, 0.0])
+    return {"spring_constant": float(np.sqrt(max(gk @ cov @ gk, 0.0))),
+            "resonance_hz": float(np.sqrt(max(cov[1, 1], 0.0))),
+            "quality_factor": float(np.sqrt(max(cov[2, 2], 0.0)))}
+
+
+def snap_in_contact(z_m: ArrayLike, deflection_m: ArrayLike, adhesion_deflection: float,
+                    *, baseline_fraction: float = 0.05) -> tuple[float, float] | None:
+    """Contact z (m) of an extension curve on an adhesive (DMT) sample, and its standard
+    uncertainty (m), from the snap-in: with a constant attraction F_ad in contact the
+    deflection drops by adhesion_deflection = F_ad / k (m) the moment the tip touches.
+    The deflection is smoothed by a centred moving average of w samples, w chosen so that
+    the smoothed noise is a twentieth of the drop (SNAP_MIN_WINDOW .. SNAP_MAX_WINDOW), and
+    the contact is the z where it first falls below the free baseline by SNAP_THRESHOLD of
+    the drop and stays there (80 % of the next w samples). A quarter, not a half: with the
+    oscillator cantilever and a cone (zero contact stiffness at h = 0) the drop is not a
+    clean step but rings and creeps in over ~1 ms, hovering near half its depth at first;
+    for a clean step the quarter crossing is w/4 samples early (added back). The baseline
+    is the first baseline_fraction of the curve (a deep indent re-touches early in it).
+    z_m and deflection_m in time order (the extension). None when the drop cannot be
+    told from the noise: use `contact_point` then."""
+    z = np.asarray(z_m, dtype=np.float64)
+    d = np.asarray(deflection_m, dtype=np.float64)
+    n0 = max(int(baseline_fraction * d.size), 10)
+    base = float(np.median(d[:n0]))
+    sigma = 1.4826 * float(np.median(np.abs(d[:n0] - base)))
+    delta = float(adhesion_deflection)
+    if not delta > 0:
+        return None
+    w = max(int(np.ceil((20.0 * sigma / delta) ** 2)), SNAP_MIN_WINDOW) | 1
+    if w > SNAP_MAX_WINDOW or 4 * w > d.size:
+        return None
+    smooth = np.convolve(d - base, np.ones(w) / w, mode="same")
+    below = smooth < -SNAP_THRESHOLD * delta
+    persist = np.convolve(below.astype(float), np.ones(w) / w, mode="full")[w - 1:]
+    ok = np.flatnonzero(below & (persist > 0.8))
+    ok = ok[(ok >= n0 // 2 + w) & (ok < d.size - w)]
+    if ok.size == 0:
+        return None
+    # a centred average of a step crosses SNAP_THRESHOLD of it (1/2 - SNAP_THRESHOLD) w early
+    i = min(int(ok[0]) + int(round((0.5 - SNAP_THRESHOLD) * w)), d.size - 1)
+    step = float(np.median(np.abs(np.diff(z[max(i - 50, 1):i + 1]))))
+    # the crossing's timing error: smoothed noise over the smoothed step's slope
+    return float(z[i]), max(2.0, w / 10.0) * step + 1e-13
+
+
+#: Longest moving average `snap_in_contact` uses (samples).
+SNAP_MAX_WINDOW = 401
+#: Shortest one (samples): averages over the ringing of a ~10-15 kHz lever at 50 kS/s.
+SNAP_MIN_WINDOW = 15
+#: Fraction of the drop at which `snap_in_contact` places the touch.
+SNAP_THRESHOLD = 0.25

@@ -102,7 +102,9 @@ class Device:
         self.info: DeviceInfo = backend.identify()
         ao = self.info.channel("ao", 0)
         self.ao_range: tuple[float, float] = ao.ranges[0]
+        self.ao_bits: int = ao.bits  # resolution and ranges come from IDENTIFY, never assumed
         self.ai_ranges = {c.name: c.ranges[0] for c in self.info.channels if c.direction == "ai"}
+        self.ai_bits = {c.name: c.bits for c in self.info.channels if c.direction == "ai"}
         st = backend.status()
         if st.state in (TargetState.RUNNING, TargetState.ARMED, TargetState.FAULT):
             self._limits = st.limits  # reconnected to a busy target: take what is in force
@@ -135,11 +137,12 @@ class Device:
             i = int(outside[0])
             raise LimitError(f"AO sample {i} ({volts[i]:.4f} V) breaks the safety limits: "
                              f"outside [{lim.ao_min_v:g}, {lim.ao_max_v:g}] V")
-        codes = volts_to_code(volts, *self.ao_range)
+        codes = volts_to_code(volts, *self.ao_range, self.ao_bits)
         played = np.concatenate([codes, codes[:1]]) if wraps else codes
         prev = None if previous_volts is None else int(volts_to_code(previous_volts,
-                                                                     *self.ao_range))
-        bad = first_limit_violation(played, self._limits, self.ao_range, previous_code=prev)
+                                                                     *self.ao_range, self.ao_bits))
+        bad = first_limit_violation(played, self._limits, self.ao_range, previous_code=prev,
+                                    bits=self.ao_bits)
         if bad is not None:
             v = volts[bad % len(volts)]
             lim = self._limits
@@ -182,7 +185,8 @@ class Device:
     @property
     def hold_volts(self) -> float:
         """AO value the target holds between runs, V."""
-        return float(code_to_volts(self.backend.status().ao_hold_code, *self.ao_range))
+        return float(code_to_volts(self.backend.status().ao_hold_code, *self.ao_range,
+                                   self.ao_bits))
 
     @property
     def stage(self):
@@ -313,7 +317,8 @@ class Task:
         return self._read_stream(n_samples, timeout)
 
     def _volts(self, codes: np.ndarray) -> dict[str, np.ndarray]:
-        return {name: code_to_volts(codes[:, i], *self.device.ai_ranges[name])
+        dev = self.device
+        return {name: code_to_volts(codes[:, i], *dev.ai_ranges[name], dev.ai_bits[name])
                 for i, name in enumerate(self.ai_names)}
 
     def _read_finite(self) -> Capture:

@@ -6,7 +6,9 @@ Used by the CLI and the console; the sequence itself is the plan in
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,10 +17,13 @@ from typing import Any
 
 import numpy as np
 
+from spmdaq.analysis.pipeline import analyze_result
 from spmdaq.measure_config import load_measure_config
 from spmdaq.plans.broadband import MeasurementResult, broadband_measurement
 from spmdaq.plans.runner import PlanRunner
 from spmdaq.protocol import Limits
+
+PARKED_VOLTS = 1e-4  # |held drive| below this counts as parked at 0 V
 
 
 @dataclass
@@ -30,18 +35,37 @@ class MeasureOptions:
     seed: int | None = None
     max_iterations: int | None = None
     target_error: float | None = None
-    overwrite: bool = True
+    overwrite: bool = False  # replace an existing file at `out` (the CLI's --overwrite)
     resume: str | None = None  # an incomplete run record to continue
 
 
+def _override(cfg: dict, table: str, key: str, value: Any, flag: str) -> None:
+    """Set cfg[table][key] from a command-line flag, checked like the config key."""
+    from spmdaq.measure_config import MeasureConfigError, parse_measure_config
+
+    if key == "max_iterations" and isinstance(value, int) and value < 1:
+        raise MeasureConfigError(f"{flag} {value!r}: must be an integer >= 1")
+    try:
+        checked, _ = parse_measure_config({table: {key: value}})
+    except MeasureConfigError as exc:
+        reason = str(exc).split(": ", 1)[-1]
+        raise MeasureConfigError(f"{flag} {value!r}: {reason}") from None
+    cfg[table][key] = checked[table][key]
+
+
 def build_config(opts: MeasureOptions) -> tuple[dict, dict]:
+    """The measurement config (file + flags, every value checked) and the emulator tables.
+
+    Raises MeasureConfigError naming the key or flag; nothing is touched on disk.
+    """
     cfg, emulator = load_measure_config(opts.config)
-    if opts.seed is not None:
-        cfg["measure"]["seed"] = opts.seed
-    if opts.max_iterations is not None:
-        cfg["miic"]["max_iterations"] = opts.max_iterations
-    if opts.target_error is not None:
-        cfg["miic"]["target_error"] = opts.target_error
+    for table, key, value, flag in (("measure", "seed", opts.seed, "--seed"),
+                                    ("miic", "max_iterations", opts.max_iterations,
+                                     "--max-iterations"),
+                                    ("miic", "target_error", opts.target_error,
+                                     "--target-error")):
+        if value is not None:
+            _override(cfg, table, key, value, flag)
     return cfg, emulator
 
 
@@ -60,8 +84,16 @@ def open_device(opts: MeasureOptions, cfg: dict, emulator: dict, explicit_keys: 
     for key, emu_key in (("calibration.z_sensor_nm_per_volt", "piezo.z_sensor_nm_per_volt"),
                          ("analysis.tip_radius", "cantilever.tip_radius"),
                          ("analysis.poisson", "samples.pdms.poisson"),
-                         ("calibration.temperature", "cantilever.temperature")):
-        if key not in explicit_keys:
+                         ("calibration.temperature", "cantilever.temperature"),
+                         ("calibration.ai_filter_hz", "daq.ai_filter_hz"),  # the DAQ card's
+                         # the head and the tip the operator has mounted (issue 10) ...
+                         ("analysis.piezo_actuates", "piezo.actuates"),
+                         ("analysis.tip_shape", "cantilever.tip_shape"),
+                         ("analysis.tip_half_angle_deg", "cantilever.tip_half_angle_deg"),
+                         # ... and whether this emulated cantilever has a tip mass in contact
+                         # (its quasi_static mode is massless there, which no real one is)
+                         ("analysis.cantilever_model", "cantilever.dynamics")):
+        if key not in explicit_keys and emu_key in emu_config:
             table, name = key.split(".")
             cfg[table][name] = emu_config[emu_key]
     return spmdaq.open("emu://", config=emu_config, clock="freerun"), emu_config
@@ -74,6 +106,14 @@ def _explicit_keys(path: str | None) -> set[str]:
 
     tables = tomllib.loads(Path(path).read_text())
     return {f"{t}.{k}" for t, v in tables.items() if isinstance(v, dict) for k in v}
+
+
+def _noise_floor(result: MeasurementResult) -> float | None:
+    """miic.noise_floor of the JSON: median Step.noise_floor (recorded trials included)."""
+    floors = [float(t["noise_floor"]) for t in result.miic_recorded if "noise_floor" in t]
+    floors += [s.noise_floor for s in result.miic_steps]
+    floors = [f for f in floors if np.isfinite(f)]
+    return float(np.median(floors)) if floors else None
 
 
 def summary(result: MeasurementResult, record_path: str | None) -> dict[str, Any]:
@@ -90,11 +130,17 @@ def summary(result: MeasurementResult, record_path: str | None) -> dict[str, Any
             "iterations": len(trials),
             "converged": result.miic_verdict == "converged",
             "verdict": result.miic_verdict,
+            # the in-band error the steady copies' spread implies (median over the trials)
+            "noise_floor": _noise_floor(result),
         },
         "calibration": {
             "spring_constant": result.calibration.spring_constant,
             "invols_nm_per_volt": result.calibration.invols_nm_per_volt,
             "source": result.calibration.source,
+            # free resonance (Hz) and Q: thermal fit, or configured when skipped (issue 10)
+            **{key: (float(v) if np.isfinite(v := getattr(result.calibration, key,
+                                                          float("nan"))) else None)
+               for key in ("resonance_hz", "quality_factor")},
         },
         "record": str(record_path) if record_path else None,
     }
@@ -107,26 +153,50 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
 
     With `device` (an open spmdaq.Device) the run uses it and leaves it open; otherwise it
     opens opts.device or the embedded emulator and closes it at the end.
+
+    Everything that can be checked before a file is touched is checked first, in this order:
+    the flags and the config (MeasureConfigError), the output (`record_guard.check_output`:
+    an existing file needs `opts.overwrite`; a record held by another run is refused), the
+    --json directory, the device URL and the connection. The record is created (under its
+    writer lock) only then; a run that fails before its first completed step removes the
+    record it created. On any failure after connecting, the drive is parked at 0 V.
     """
     from spmdaq import __version__
     from spmdaq.record import RunRecord
+    from spmdaq.record_guard import RecordLock, check_output, lock_holder
 
     resume = None
     if opts.resume:
         from firmware_sim import Config
         from spmdaq.plans.resume import resume_state
-        from spmdaq.record import open_record
+        from spmdaq.record import RecordError, open_record
+        from spmdaq.record_guard import RecordLockedError
 
+        holder = lock_holder(opts.resume)
+        if holder is not None:
+            raise RecordLockedError(f"run record {opts.resume} is being written by another "
+                                    f"run (pid {holder.get('pid')} on host "
+                                    f"{holder.get('host')}, started {holder.get('started')})",
+                                    holder)
         with open_record(opts.resume) as reader:
             if reader.complete:
                 raise ValueError(f"{opts.resume} is a complete run record: nothing to resume")
-            stored = reader.config
-            resume = resume_state(reader)
-        cfg = stored["measurement"]
-        for key, value in (("max_iterations", opts.max_iterations),
-                           ("target_error", opts.target_error)):
+            try:
+                stored = reader.config
+                cfg = stored.get("measurement") if isinstance(stored, dict) else None
+                if not isinstance(cfg, dict) or not isinstance(cfg.get("measure"), dict):
+                    raise RecordError(f"{opts.resume} cannot be resumed: it holds no "
+                                      "measurement configuration (not a spmdaq measure run)")
+                resume = resume_state(reader)
+            except (KeyError, ValueError, TypeError) as exc:
+                raise RecordError(f"{opts.resume} cannot be resumed: it is not a record of "
+                                  f"spmdaq measure ({type(exc).__name__}: {exc})") from exc
+        for table, key, value, flag in (("miic", "max_iterations", opts.max_iterations,
+                                         "--max-iterations"),
+                                        ("miic", "target_error", opts.target_error,
+                                         "--target-error")):
             if value is not None:
-                cfg["miic"][key] = value
+                _override(cfg, table, key, value, flag)
         opts.out = opts.resume
         emu_config = None
         if stored.get("emulator"):
@@ -139,6 +209,8 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
     else:
         cfg, emulator = build_config(opts)
         explicit = _explicit_keys(opts.config)
+        check_output(opts.out, opts.overwrite)
+    _check_json_path(opts.json)
     if device is not None:
         dev, owned = device, False
         emu_config = None if resume is None else emu_config
@@ -160,24 +232,33 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
                   "latency_samples": info.latency_samples}
         full_config = {"measurement": cfg,
                        "emulator": dict(emu_config) if emu_config is not None else None}
-        if resume is not None:
-            record = RunRecord.resume(opts.out, software_version=__version__)
-        else:
-            record = RunRecord.create(opts.out, config=full_config,
-                                      seeds={"measure": m["seed"]}, device=device,
-                                      software_version=__version__, overwrite=opts.overwrite)
-        with record:
-            runner = PlanRunner(dev, record, sample_rate=m["sample_rate"], reporter=reporter,
-                                stage_timeout=cfg["approach"]["timeout"],
-                                should_stop=should_stop)
-            result = runner.run(broadband_measurement(cfg, resume))
-            out = summary(result, opts.out)
-            out["elapsed_s"] = time.time() - started
-            analysis = _analyze(record, result, cfg, reporter)
-            if analysis is not None:
-                out.update(analysis)
-            record.write_json("results", "summary", out)
-            record.finalize()
+        with RecordLock(opts.out) as lock:  # one writer per record, held to the end
+            if resume is not None:
+                record = RunRecord.resume(opts.out, software_version=__version__, lock=lock)
+            else:
+                check_output(opts.out, opts.overwrite)  # again, now under the lock
+                record = RunRecord.create(opts.out, config=full_config,
+                                          seeds={"measure": m["seed"]}, device=device,
+                                          software_version=__version__,
+                                          overwrite=opts.overwrite, lock=lock)
+            try:
+                with record:
+                    runner = PlanRunner(dev, record, sample_rate=m["sample_rate"],
+                                        reporter=reporter,
+                                        stage_timeout=cfg["approach"]["timeout"],
+                                        should_stop=should_stop)
+                    result = runner.run(broadband_measurement(cfg, resume))
+                    out = summary(result, opts.out)
+                    out["elapsed_s"] = time.time() - started
+                    out.update(_analyze(record, result, cfg, reporter))
+                    record.write_json("results", "summary", out)
+                    record.finalize()
+            except BaseException as exc:
+                _make_safe(dev, cfg, exc)
+                if resume is None and not record.steps:  # nothing of the run was kept
+                    with contextlib.suppress(OSError):
+                        Path(opts.out).unlink()
+                raise
     finally:
         if owned:
             dev.close()
@@ -186,12 +267,44 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
     return out
 
 
-def _analyze(record, result: MeasurementResult, cfg: dict, reporter) -> dict | None:
-    """The viscoelastic analysis of the two captures, if the analysis layer is present."""
+def _check_json_path(path: str | None) -> None:
+    """--json FILE must be writable where it is going, before the run starts."""
+    if path is None:
+        return
+    p = Path(path).absolute()
+    if p.is_dir():
+        raise ValueError(f"--json {path}: is a directory")
+    if not p.parent.is_dir():
+        raise FileNotFoundError(f"--json {path}: directory {p.parent} does not exist")
+    if not os.access(p.parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise PermissionError(f"--json {path}: permission denied")
+
+
+def _make_safe(dev, cfg: dict, exc: BaseException) -> None:
+    """After a failed run: stop the target's run and ramp the held drive to 0 V (parked).
+
+    Best effort: if the target cannot be reached (the link is what failed), a note is added
+    to `exc` and nothing else happens.
+    """
+    from spmdaq.plans.broadband import park
+    from spmdaq.protocol import TargetState
+
     try:
-        from spmdaq.analysis.pipeline import analyze_result
-    except ImportError:
-        return None
+        st = dev.status()
+        if st.state in (TargetState.RUNNING, TargetState.ARMED):
+            dev.backend.stop()
+        hold = dev.hold_volts
+        if abs(hold) > PARKED_VOLTS:
+            PlanRunner(dev, None, sample_rate=cfg["measure"]["sample_rate"]).run(
+                park(hold, cfg))
+    except Exception as park_exc:  # noqa: BLE001 - the original failure is what is raised
+        if hasattr(exc, "add_note"):
+            exc.add_note(f"(the drive could not be parked: {type(park_exc).__name__}: "
+                         f"{park_exc})")
+
+
+def _analyze(record, result: MeasurementResult, cfg: dict, reporter) -> dict[str, Any]:
+    """The viscoelastic analysis of the two captures (recorded, and its JSON fields)."""
     return analyze_result(result, cfg, record=record, reporter=reporter)
 
 

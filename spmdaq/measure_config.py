@@ -51,6 +51,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "force_curve_retract_volts": 4.0,
         "force_curve_overshoot_volts": 1.0,  # extend past 0 V: hysteresis shortens the return
         "force_curve_duration": 0.4,  # s for the whole retract-and-extend curve
+        "force_curve_dwell": 0.2,  # s held retracted before the extension (surface recovery)
+        "resonance_hz": 10000.0,  # Hz, free resonance, used when skipped (else thermal fit)
+        "quality_factor": 20.0,  # free Q, used when skipped (else thermal fit)
+        "z_sensor_uncertainty": 0.01,  # relative standard uncertainty of the z-sensor scale
+        "ai_filter_hz": 0.0,  # Hz, the AI anti-alias filter (4th-order Butterworth; 0 = none)
     },
     "approach": {
         "max_travel": 25e-6,  # m of coarse z travel
@@ -59,9 +64,30 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     },
     "analysis": {
         "band_hz": [1.0, 4500.0],  # Hz, usable band of the complex compliance
-        "prony_terms": 4,
+        "model": "auto",  # "prony" | "kww" | "auto" (lower BIC), docs/analysis.md
+        "prony_terms": 0,  # 0: number of Prony terms picked from the data (BIC); N > 0 forces N
+        "tip_shape": "sphere",  # "paraboloid" | "sphere" | "cone" (Sneddon's contact laws)
         "tip_radius": 57e-9,  # m, from imaging a probe calibration sample
+        "tip_half_angle_deg": 35.0,  # deg, half-opening angle of a cone tip
+        "tip_radius_uncertainty": 0.1,  # relative standard uncertainty of tip_radius
+        "tip_half_angle_uncertainty": 0.05,  # relative std of tip_half_angle_deg (cone)
         "poisson": 0.5,  # of the soft sample (PDMS)
+        "cantilever_model": "oscillator",  # "oscillator" | "quasi_static" (the seed's P = k d)
+        "piezo_actuates": "tip",  # "tip" (tip-scanning head) | "sample"
+    },
+    "map": {  # spmdaq map (docs/maps.md); the tables above apply to its setup and pixels
+        "period": 0.25,  # s, one copy of the per-pixel drive (f_lo = 1/period)
+        "reference": "sapphire",  # the hard reference site the drive is learned and played on
+        "retract_distance": 100e-9,  # m, coarse lift between pixels
+        "preroll": 0.01,  # s, ramp into the drive per pixel (and the park ramp)
+        # per-pixel force curve (contact point, adhesion): at the single point's extension
+        # speed (~25 V/s); a 2x faster one biases the contact point on creeping PDMS
+        # and with it J(t) by ~4 %
+        "force_curve_duration": 0.19,  # s
+        "force_curve_retract_volts": 2.0,  # V: frees the tip (100 nm at 50 nm/V)
+        "force_curve_overshoot_volts": 0.4,  # V
+        "model": "prony",  # per-pixel model (the analysis table's choice, fixed for speed)
+        "prony_terms": 4,  # per-pixel Prony terms (0 = picked by BIC per pixel, ~50x slower)
     },
 }
 
@@ -73,8 +99,24 @@ _POSITIVE = {"measure.sample_rate", "measure.normal_load", "excitation.cutoff_hz
              "calibration.force_curve_retract_volts", "calibration.force_curve_overshoot_volts",
              "calibration.force_curve_duration",
              "approach.max_travel", "analysis.tip_radius", "approach.retract_distance",
+             "calibration.resonance_hz", "calibration.quality_factor",
+             "analysis.tip_half_angle_deg",
              "approach.timeout",
-             "measure.ao_slew", "measure.deflection_max", "miic.target_error"}
+             "measure.ao_slew", "measure.deflection_max", "miic.target_error",
+             "map.period", "map.retract_distance", "map.force_curve_duration",
+             "map.force_curve_retract_volts"}
+
+
+#: Keys that take one of a few words.
+CHOICES = {"analysis.model": ("prony", "kww", "auto"),
+           "analysis.tip_shape": ("paraboloid", "sphere", "cone"),
+           "analysis.cantilever_model": ("oscillator", "quasi_static"),
+           "analysis.piezo_actuates": ("tip", "sample")}
+
+#: Relative uncertainties: >= 0 and < 1.
+_RELATIVE = {"calibration.z_sensor_uncertainty", "analysis.tip_radius_uncertainty",
+             "analysis.tip_half_angle_uncertainty"}
+_NON_NEGATIVE = {"calibration.ai_filter_hz", "calibration.force_curve_dwell"}
 
 
 class MeasureConfigError(ValueError):
@@ -97,6 +139,11 @@ def _check(table: str, key: str, value: Any, default: Any) -> Any:
             raise MeasureConfigError(f"config key '{name}' = {value!r}: must be a number")
         if name in _POSITIVE and value <= 0:
             raise MeasureConfigError(f"config key '{name}' = {value!r}: must be > 0")
+        if name in _NON_NEGATIVE and value < 0:
+            raise MeasureConfigError(f"config key '{name}' = {value!r}: must be >= 0")
+        if name in _RELATIVE and not 0 <= value < 1:
+            raise MeasureConfigError(f"config key '{name}' = {value!r}: must be a relative "
+                                     "uncertainty in [0, 1)")
         return float(value)
     if isinstance(default, list):
         if not isinstance(value, list) or len(value) != len(default) or not all(
@@ -104,6 +151,9 @@ def _check(table: str, key: str, value: Any, default: Any) -> Any:
             raise MeasureConfigError(f"config key '{name}' = {value!r}: must be a list of "
                                      f"{len(default)} numbers")
         return [float(x) for x in value]
+    if name in CHOICES and value not in CHOICES[name]:
+        raise MeasureConfigError(f"config key '{name}' = {value!r}: must be one of "
+                                 + ", ".join(repr(c) for c in CHOICES[name]))
     return value
 
 

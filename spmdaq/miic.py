@@ -15,9 +15,17 @@ deflection of all copies comes back; copy 1 absorbs transients and hysteresis me
 2..n are steady state: their mean estimates z_{k-1}, their spread estimates |z_n|.
 
 Choices that differ from the bare Eq. 1 (see docs/miic.md):
-- bins whose estimated NSR fails Eq. 2 (with a safety factor), or whose measured output is too
-  small or too noisy to divide by, are HELD at their previous value instead of set to zero;
+- the first trial may be per bin, u_0 = beta z_d / G_probe (the probe's measured inverse,
+  scaled to keep contact) instead of one scalar alpha, so no bin starts buried in noise;
+- Eq. 1 is u + (z_d - z) / G with G = z / u: where a bin's own output is too small or noisy to
+  divide by, G is pooled from the bin, its neighbours and the probe (a Wiener inverse step);
+  from the second trial on a precise secant gain (z_k - z_{k-1}) / (u_k - u_{k-1}) replaces
+  the ratio (distortion from the other bins does not count as gain);
+- bins whose estimated NSR fails Eq. 2 (with a safety factor) are HELD at their previous
+  value instead of set to zero;
 - bins above the cutoff are kept at zero drive;
+- the run stops at its noise floor (``noise_floor``) when that is above the target;
+- ``method="seed"`` is the plain Eq. 1 ratio with the Eq. 2 mask (the benchmark's baseline);
 - the DC bin (normal load) is by default updated incrementally with the low-frequency gain
   measured on the same trial, u_dc += (z_d,dc - z_dc) / g, because the deflection is an affine
   function of the drive (contact offset) and the bare ratio update diverges at DC when the
@@ -44,12 +52,15 @@ __all__ = [
     "SteadyState",
     "Step",
     "TrackingMetrics",
+    "UpdateSource",
     "Verdict",
+    "bin_diagnostics",
     "choose_alpha",
     "eq2_error_bound",
     "estimate_frequency_response",
     "initial_spectrum",
     "miic_update",
+    "noise_floor",
     "noise_to_signal_ratio",
     "nsr_threshold",
     "split_copies",
@@ -287,6 +298,8 @@ class FrequencyResponse:
     dc_gain : low-frequency gain (m/V), median Re(response) at the lowest valid bins.
     input_dc : mean of the probe drive (V).
     output_dc : mean of the steady-state probe deflection (m).
+    response_std : standard deviation (m/V) of ``response`` per bin from the noise of the mean
+        probe output, nan where not estimated (None when built by hand).
     """
 
     frequencies: np.ndarray
@@ -295,6 +308,7 @@ class FrequencyResponse:
     dc_gain: float
     input_dc: float
     output_dc: float
+    response_std: np.ndarray | None = None
 
     @property
     def offset(self) -> float:
@@ -352,6 +366,8 @@ def estimate_frequency_response(
         raise ValueError("probe response is buried in noise at every in-band bin")
     response = np.full(f.shape, np.nan + 0j)
     response[valid] = state.spectrum[valid] / u_spec[valid]
+    response_std = np.full(f.shape, np.nan)
+    response_std[valid] = state.noise[valid] / u_mag[valid]
     dc_gain = _low_frequency_gain(state.spectrum, u_spec, valid, f, dc_gain_band_hz)
     if dc_gain is None:
         raise ValueError("could not estimate the low-frequency gain from the probe")
@@ -362,6 +378,7 @@ def estimate_frequency_response(
         dc_gain=dc_gain,
         input_dc=float(u_copy.mean()),
         output_dc=float(state.mean.mean()),
+        response_std=response_std,
     )
 
 
@@ -369,11 +386,17 @@ def estimate_frequency_response(
 class AlphaChoice:
     """Initial MIIC gain and DC drive chosen from a probe.
 
-    alpha : V/m, u_0 = alpha * z_d on the in-band bins.
+    alpha : V/m, scalar first-trial gain of the seed's rule, u_0 = alpha * z_d on the in-band
+        bins, alpha = sign(G(0)) / max|G| (scaled down for contact if needed).
     dc_input : V, first-trial drive mean expected to give mean(z_d).
     dc_gain, peak_gain : probe's low-frequency and peak |gain| (m/V).
     predicted_min_deflection, predicted_max_deflection : first-trial deflection extremes (m)
-        predicted from the probe response.
+        predicted from the probe response for the input the learner will play (the per-bin
+        one when ``alpha_spectrum`` is set, else the scalar one).
+    alpha_spectrum : complex V/m per rfft bin, or None: the per-bin first-trial gain
+        beta / G_probe(jw) on the bins the probe measured, the scalar ``alpha`` elsewhere, with
+        0 < beta <= 1 the contact-keeping scale (see choose_alpha). MiicLearner accepts it as
+        ``alpha``.
     """
 
     alpha: float
@@ -382,6 +405,19 @@ class AlphaChoice:
     peak_gain: float
     predicted_min_deflection: float
     predicted_max_deflection: float
+    alpha_spectrum: np.ndarray | None = None
+
+
+def _contact_scale(loop_gain: np.ndarray, zd_spec: np.ndarray, n: int, room: float,
+                   margin: float) -> tuple[float, np.ndarray]:
+    """Largest scale <= 1 of the predicted AC deflection irfft(loop_gain z_d) whose deepest
+    dip uses at most ``margin`` of ``room`` (m); returns (scale, scaled prediction)."""
+    predicted_ac = np.fft.irfft(loop_gain * zd_spec, n=n)
+    dip = -float(predicted_ac.min())
+    scale = 1.0
+    if dip > margin * room:
+        scale = margin * room / dip
+    return scale, predicted_ac * scale
 
 
 def choose_alpha(
@@ -390,15 +426,27 @@ def choose_alpha(
     *,
     min_deflection: float = 0.5e-9,
     margin: float = 0.5,
+    per_bin: bool = True,
 ) -> AlphaChoice:
-    """Choose alpha so the first trial stays in contact despite the resonance.
+    """Choose the first-trial gain so the first trial stays in contact despite the resonance.
 
-    The DC-gain inverse alpha = 1 / G(0) would drive the resonance hard (|alpha G| ~ 1/(2
-    zeta) there), so alpha = sign(G(0)) / max|G| is used: no in-band bin is amplified above
-    the desired amplitude. The first-trial deflection mean(z_d) + irfft(alpha G z_d) is then
-    predicted from the probe response (bins the probe could not measure count at gain 1); if
-    its deepest dip would use more than ``margin`` of the room mean(z_d) - min_deflection,
-    alpha is scaled down to fit. The DC drive is set by the affine DC relation of the probe.
+    Scalar rule (the seed's u_0 = alpha z_d, always computed): the DC-gain inverse
+    alpha = 1 / G(0) would drive the resonance hard (|alpha G| ~ 1/(2 zeta) there), so
+    alpha = sign(G(0)) / max|G| is used: no in-band bin is amplified above the desired
+    amplitude. Off the resonance that leaves the first output at |G| / max|G| of z_d (2 zeta
+    at low frequency, less above the resonance), which is what made the learner slow on
+    lightly damped scanners and wide bands: those bins' outputs are then buried in noise and
+    distortion.
+
+    Per-bin rule (``per_bin=True``, the default, in ``alpha_spectrum``): alpha(jw) =
+    beta / G_probe(jw) on the bins the probe measured (the probe's measured inverse, no model),
+    the scalar alpha elsewhere, so every bin's first output is beta z_d. With the probe the
+    predicted first trial is beta z_d (unmeasured bins counted at gain 1).
+
+    In both cases the first-trial deflection mean(z_d) + irfft(alpha G z_d) is predicted from
+    the probe response (bins the probe could not measure count at gain 1); if its deepest dip
+    would use more than ``margin`` of the room mean(z_d) - min_deflection, the gain is scaled
+    down to fit. The DC drive is set by the affine DC relation of the probe.
 
     Raises ValueError if mean(z_d) <= min_deflection (no room at all).
     """
@@ -417,15 +465,33 @@ def choose_alpha(
         )
     zd_spec = np.fft.rfft(zd_copy)
     zd_spec[0] = 0.0
+    g = np.nan_to_num(response.response)
     alpha = float(np.sign(response.dc_gain)) / response.peak_gain
-    loop_gain = np.where(response.valid, alpha * np.nan_to_num(response.response), 1.0)
+    loop_gain = np.where(response.valid, alpha * g, 1.0)
     loop_gain[0] = 0.0
-    predicted_ac = np.fft.irfft(loop_gain * zd_spec, n=n)
-    dip = -float(predicted_ac.min())
-    if dip > margin * room:
-        scale = margin * room / dip
-        alpha *= scale
-        predicted_ac *= scale
+    scale, predicted_ac = _contact_scale(loop_gain, zd_spec, n, room, margin)
+    alpha *= scale
+    alpha_spectrum = None
+    if per_bin and np.any(response.valid & (np.abs(g) > 0.0)):
+        usable = response.valid & (np.abs(g) > 0.0)
+        inverse = np.full(g.shape, alpha, dtype=complex)
+        inverse[usable] = 1.0 / g[usable]
+        # in-band bins the probe could not measure (its output below 10x its noise: a small
+        # gain there, or low-frequency drift) get the measured inverse interpolated from the
+        # nearest measured bins; where the gain is small that under-drives, never over-drives
+        f = response.frequencies
+        band = (f > 0.0) & (f <= f[usable].max())
+        gaps = band & ~usable
+        if np.any(gaps):
+            inverse[gaps] = np.interp(f[gaps], f[usable], inverse[usable].real) + 1j * np.interp(
+                f[gaps], f[usable], inverse[usable].imag)
+            usable = usable | gaps
+        inverse[0] = 0.0
+        loop_gain = np.ones(g.shape)
+        loop_gain[0] = 0.0
+        beta, predicted_ac = _contact_scale(loop_gain, zd_spec, n, room, margin)
+        inverse[usable] *= beta
+        alpha_spectrum = inverse
     return AlphaChoice(
         alpha=alpha,
         dc_input=response.input_dc + (zd_mean - response.output_dc) / response.dc_gain,
@@ -433,6 +499,7 @@ def choose_alpha(
         peak_gain=response.peak_gain,
         predicted_min_deflection=zd_mean + float(predicted_ac.min()),
         predicted_max_deflection=zd_mean + float(predicted_ac.max()),
+        alpha_spectrum=alpha_spectrum,
     )
 
 
@@ -441,8 +508,20 @@ class Verdict(enum.StrEnum):
 
     CONTINUE = "continue"
     CONVERGED = "converged"
+    NOISE_FLOOR = "noise_floor"
     ITERATION_LIMIT = "iteration_limit"
     DIVERGING = "diverging"
+
+
+class UpdateSource(enum.IntEnum):
+    """How one rfft bin of u_{k+1} was obtained from trial k (``Step.source``)."""
+
+    HELD = 0  # not updated: Eq. 2 failed, no usable gain, or out of band
+    RATIO = 1  # Eq. 1, u z_d / z (the bin's own measured gain)
+    PROBE = 2  # u + (z_d - z) / G_probe (own output too small or noisy to divide by)
+    NEIGHBOURS = 3  # u + (z_d - z) / G over the neighbouring bins (no probe there)
+    DC_GAIN = 4  # u + (z_d - z) / g with the low-frequency gain g (DC and the lowest bins)
+    SECANT = 5  # u + (z_d - z) / G, G = (z_k - z_{k-1}) / (u_k - u_{k-1}) of the bin
 
 
 @dataclass(frozen=True, eq=False)
@@ -458,6 +537,11 @@ class Step:
         a terminal verdict).
     nsr : per-bin NSR estimate eps = |z_n| / |z_d| of trial k.
     dc_gain : low-frequency gain (m/V) used for the incremental DC update.
+    noise_floor : in-band error (dimensionless) the steady copies' spread implies, see
+        ``noise_floor``.
+    gain_error : per-bin |z - z_d| / |z_d| of trial k (nan where z_d is zero).
+    source : per-bin UpdateSource code (int8) of u_{k+1} (all HELD on a terminal verdict).
+    held : bool per bin, in band and not updated (on CONTINUE), i.e. kept at u_k.
     """
 
     iteration: int
@@ -468,10 +552,85 @@ class Step:
     update_mask: np.ndarray
     nsr: np.ndarray
     dc_gain: float
+    noise_floor: float = float("nan")
+    gain_error: np.ndarray | None = None
+    source: np.ndarray | None = None
+    held: np.ndarray | None = None
 
     @property
     def done(self) -> bool:
         return self.verdict is not Verdict.CONTINUE
+
+
+def noise_floor(noise: np.ndarray, zd_spectrum: np.ndarray, in_band: np.ndarray) -> float:
+    """In-band relative RMS error that the noise of the mean of the steady copies implies.
+
+    ``noise`` is |z_n| per rfft bin (the noise of the mean, as SteadyState.noise), ``zd_spectrum``
+    the desired output, both with the same FFT scaling. A trial at the floor shows its own
+    measurement noise plus the noise the previous update learned (u_k = u_{k-1} z_d / (z +
+    z_n) gives z_k ~ z_d (1 - z_n / z_d)), two independent terms of the same size, so
+
+        floor = sqrt(2 sum_band |z_n|^2 / sum_band |z_d|^2),
+
+    the same ratio ``tracking_metrics`` takes for ``in_band``. With two steady copies,
+    |z_n| is half their difference. No iteration can go below it; more copies lower it.
+    """
+    band = np.asarray(in_band, dtype=bool)
+    ref = float(np.sum(np.abs(zd_spectrum[band]) ** 2))
+    if not ref > 0.0:
+        return float("nan")
+    return float(np.sqrt(2.0 * np.sum(np.asarray(noise)[band] ** 2) / ref))
+
+
+def bin_diagnostics(
+    step: Step, frequencies: np.ndarray, in_band: np.ndarray, edges_hz: Sequence[float]
+) -> list[dict[str, float]]:
+    """Per-band summary of one Step (pure): for each [edge_i, edge_i+1) band of in-band bins,
+    the number of bins, the fraction held, the median NSR, the RMS per-bin gain error
+    |z - z_d| / |z_d| of the trial and the fraction of bins per UpdateSource."""
+    rows = []
+    f = np.asarray(frequencies)
+    for lo, hi in zip(edges_hz[:-1], edges_hz[1:], strict=True):
+        sel = in_band & (f >= lo) & (f < hi)
+        if not np.any(sel):
+            continue
+        row: dict[str, float] = {"f_lo": float(lo), "f_hi": float(hi), "bins": int(sel.sum())}
+        held = step.held if step.held is not None else ~step.update_mask
+        row["held"] = float(np.mean(held[sel]))
+        row["nsr"] = float(np.median(step.nsr[sel]))
+        if step.gain_error is not None:
+            row["gain_error"] = float(np.sqrt(np.nanmean(step.gain_error[sel] ** 2)))
+        if step.source is not None:
+            for src in UpdateSource:
+                row[src.name.lower()] = float(np.mean(step.source[sel] == src))
+        rows.append(row)
+    return rows
+
+
+def _neighbourhood_estimate(u_spec: np.ndarray, z_spec: np.ndarray, noise2: np.ndarray,
+                            width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares gain G = sum(z u*) / sum(|u|^2) over the 2 width + 1 bins around each bin
+    and its variance: sum(|z_n|^2 |u|^2) / sum(|u|^2)^2 (noise) plus the excess of the
+    residual power sum|z - G u|^2 over the noise power, per unit drive power (the spread of
+    the true gains over the window); inf where the window has no drive."""
+    kernel = np.ones(max(int(width), 1) * 2 + 1)
+
+    def window(x: np.ndarray) -> np.ndarray:
+        if np.iscomplexobj(x):
+            return np.convolve(x.real, kernel, mode="same") + 1j * np.convolve(
+                x.imag, kernel, mode="same")
+        return np.convolve(x, kernel, mode="same")
+
+    u2 = np.abs(u_spec) ** 2
+    power = window(u2)
+    ok = power > 0.0
+    safe = np.where(ok, power, 1.0)
+    g = window(z_spec * np.conj(u_spec)) / safe
+    # sum |z - g u|^2 = sum|z|^2 - |sum z u*|^2 / sum|u|^2
+    resid = np.maximum(window(np.abs(z_spec) ** 2) - np.abs(g) ** 2 * power, 0.0)
+    excess = np.maximum(resid - window(noise2), 0.0) / safe
+    var = window(noise2 * u2) / safe**2 + excess
+    return np.where(ok, g, 0.0), np.where(ok, var, np.inf)
 
 
 def _neighbourhood_gain(u_spec: np.ndarray, z_spec: np.ndarray, noise: np.ndarray,
@@ -514,7 +673,17 @@ class MiicLearner:
     ----------
     zd_copy : one period of the desired deflection (m).
     sample_rate : Hz.  cutoff_hz : band edge (Hz); drive above it is kept at zero.
-    alpha : V/m, first-trial gain (see choose_alpha); nonzero.
+    alpha : V/m, first-trial gain (see choose_alpha): a nonzero scalar (the seed's
+        u_0 = alpha z_d) or a complex array over the rfft bins of one copy (per-bin
+        alpha(jw), e.g. AlphaChoice.alpha_spectrum; its DC entry is ignored).
+    method : "adaptive" (default) or "seed". Both update a bin by Eq. 1 (u z_d / z) where
+        Eq. 2 holds and its own output is precise enough to divide by. "adaptive" updates the
+        other Eq.-2 bins by u + (z_d - z) / G with G the probe's measured gain (``prior``), or
+        the neighbouring bins' gain, or (lowest bins) the DC gain. "seed" is the plain Eq. 1
+        with the Eq. 2 mask: the ratio wherever eps < threshold and |z| >= min_output_fraction
+        |z_d|, nothing else (the baseline of tools/bench/miic.py).
+    prior : the probe's FrequencyResponse, the gain used where a bin's own output is too small
+        or noisy to divide by ("adaptive" only).
     ao_limits : (min, max) analog-output volts; an input outside is refused (ValueError).
     copies : copies per trial; discard_copies : leading copies dropped as transient.
     dc_input : first-trial drive mean (V); default alpha * mean(zd_copy) (pure Eq. 1).
@@ -530,6 +699,9 @@ class MiicLearner:
     dc_gain_band_hz : bins up to this frequency estimate the DC gain on each trial.
     growth_tolerance : DIVERGING when the in-band error grew by more than this relative amount
         on two consecutive trials.
+    floor_factor : NOISE_FLOOR (stop, reported) when the trial's noise floor is above
+        target_error and the in-band error is within floor_factor times that floor (0: never;
+        a benchmark that runs a fixed number of trials).
     """
 
     def __init__(
@@ -538,7 +710,7 @@ class MiicLearner:
         *,
         sample_rate: float,
         cutoff_hz: float,
-        alpha: float,
+        alpha: float | np.ndarray,
         ao_limits: tuple[float, float],
         copies: int = 3,
         discard_copies: int = 1,
@@ -554,12 +726,33 @@ class MiicLearner:
         growth_tolerance: float = 0.0,
         initial_input: np.ndarray | None = None,
         first_iteration: int = 0,
+        method: Literal["adaptive", "seed"] = "adaptive",
+        prior: FrequencyResponse | None = None,
+        floor_factor: float = 1.2,
     ) -> None:
         zd = np.asarray(zd_copy, dtype=float)
         if zd.ndim != 1 or zd.size < 2 or not np.all(np.isfinite(zd)):
             raise ValueError("zd_copy must be a finite 1-D array of at least 2 samples")
-        if not (np.isfinite(alpha) and alpha != 0.0):
-            raise ValueError(f"alpha must be finite and nonzero, got {alpha!r}")
+        n_bins = zd.size // 2 + 1
+        if np.ndim(alpha) == 0:
+            if not (np.isfinite(alpha) and alpha != 0.0):
+                raise ValueError(f"alpha must be finite and nonzero, got {alpha!r}")
+            alpha_spec = np.full(n_bins, float(alpha), dtype=complex)
+        else:
+            alpha_spec = np.array(alpha, dtype=complex)
+            if alpha_spec.shape != (n_bins,) or not np.all(np.isfinite(alpha_spec)):
+                raise ValueError(
+                    f"a per-bin alpha must be {n_bins} finite values (the rfft bins of one "
+                    f"copy), got shape {alpha_spec.shape}")
+            if not np.any(alpha_spec[1:] != 0.0):
+                raise ValueError("alpha is zero at every bin")
+        if method not in ("adaptive", "seed"):
+            raise ValueError(f"method must be 'adaptive' or 'seed', got {method!r}")
+        if prior is not None and prior.response.shape != (n_bins,):
+            raise ValueError("prior response is not on the rfft grid of one copy")
+        if not (floor_factor >= 1.0 or floor_factor == 0.0):
+            raise ValueError(f"floor_factor must be >= 1 (or 0: never stop at the floor), got "
+                             f"{floor_factor!r}")
         lo, hi = (float(v) for v in ao_limits)
         if not lo < hi:
             raise ValueError(f"ao_limits must be (min, max) with min < max, got {ao_limits!r}")
@@ -597,7 +790,14 @@ class MiicLearner:
         self._copies = int(copies)
         self._discard = int(discard_copies)
         self._dc_mode = dc_mode
-        self._dc_gain = float(dc_gain) if dc_gain is not None else 1.0 / float(alpha)
+        if dc_gain is None:
+            dc_gain = 1.0 / float(np.real(alpha_spec[1]) if np.real(alpha_spec[1]) else
+                                  np.abs(alpha_spec[1:]).max())
+        self._dc_gain = float(dc_gain)
+        self._method = method
+        self._prior = prior
+        self._previous: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._floor_factor = float(floor_factor)
         self._target = float(target_error)
         self._max_iterations = int(max_iterations)
         self._nsr_safety = float(nsr_safety)
@@ -606,7 +806,8 @@ class MiicLearner:
         self._dc_gain_band_hz = float(dc_gain_band_hz)
         self._growth_tolerance = float(growth_tolerance)
 
-        u_spec = initial_spectrum(self._zd_spec, float(alpha), self._eligible)
+        u_spec = np.where(self._eligible, alpha_spec * self._zd_spec, 0.0)
+        u_spec[0] = alpha_spec[1].real * self._zd_spec[0]  # scalar alpha: alpha * mean(z_d)
         if dc_input is not None:
             u_spec[0] = float(dc_input) * self._n
         if initial_input is not None:  # warm start (a resumed run): go on from this drive
@@ -723,10 +924,17 @@ class MiicLearner:
             self._best_metrics = metrics
             self._best_input = played.copy()
 
+        floor = noise_floor(state.noise, self._zd_spec, self._in_band)
+        zd_mag = np.abs(self._zd_spec)
+        gain_error = np.divide(np.abs(state.spectrum - self._zd_spec), zd_mag,
+                               out=np.full(zd_mag.shape, np.nan), where=zd_mag > 0.0)
         errors = [s.metrics.in_band for s in self._history] + [metrics.in_band]
         grow = 1.0 + self._growth_tolerance
         if metrics.in_band <= self._target:
             verdict = Verdict.CONVERGED
+        elif (self._floor_factor and floor > self._target
+              and metrics.in_band <= self._floor_factor * floor):
+            verdict = Verdict.NOISE_FLOOR  # the noise, not the learner, limits: stop here
         elif len(errors) >= 3 and errors[-1] > errors[-2] * grow and errors[-2] > errors[-3] * grow:
             verdict = Verdict.DIVERGING
         elif k >= self._max_iterations:
@@ -737,60 +945,14 @@ class MiicLearner:
         no_update = np.zeros(self._frequencies.shape, dtype=bool)
         if verdict is not Verdict.CONTINUE:
             step = Step(k, played, metrics, verdict, self._best_input.copy(), no_update, nsr,
-                        self._dc_gain)
+                        self._dc_gain, floor, gain_error,
+                        np.zeros(no_update.shape, dtype=np.int8), no_update.copy())
             self._history.append(step)
             self._finished = True
             return step
 
-        mask = update_mask(
-            state,
-            self._zd_spec,
-            self._eligible,
-            nsr_safety=self._nsr_safety,
-            min_output_fraction=self._min_output_fraction,
-        )
-        gain = _low_frequency_gain(
-            state.spectrum, self._u_spec, mask & self._in_band, self._frequencies,
-            self._dc_gain_band_hz,
-        )
-        if gain is not None:
-            self._dc_gain = gain
-        if self._dc_mode == "incremental":
-            dc_ok = bool(nsr[0] < nsr_threshold(self._nsr_safety))
-            mask[0] = False
-            next_spec = miic_update(self._u_spec, state.spectrum, self._zd_spec, mask)
-            if dc_ok:
-                next_spec[0] = self._u_spec[0] + (self._zd_spec[0] - state.spectrum[0]) / (
-                    self._dc_gain
-                )
-            mask[0] = dc_ok
-        else:
-            next_spec = miic_update(self._u_spec, state.spectrum, self._zd_spec, mask)
-        # Bins whose own output is too noisy to divide by (typically a weak first trial
-        # there) would be held forever. Eq. 1 is u + (z_d - z) / G with G = z / u; for these
-        # bins G is taken as the least-squares gain over the neighbouring bins, whose noise
-        # averages out, when that neighbourhood's output clears the Eq. 2 threshold.
-        thr = nsr_threshold(self._nsr_safety)
-        held = self._in_band & ~mask & (nsr < thr)
-        # the lowest bins (drift-inflated noise) step with the measured DC gain, like DC
-        low = held & (self._frequencies <= self._dc_gain_band_hz)
-        if np.any(low):
-            next_spec[low] = self._u_spec[low] + (self._zd_spec[low] - state.spectrum[low]) / (
-                self._dc_gain)
-            mask = mask | low
-            held &= ~low
-        if np.any(held):
-            gain, snr_ok = _neighbourhood_gain(self._u_spec, state.spectrum, state.noise,
-                                               self._smoothing, thr)
-            # ...and only where the bin's own output agrees with that gain within its noise
-            # (a true notch of the plant stays held).
-            predicted = gain * self._u_spec
-            agrees = np.abs(state.spectrum - predicted) <= np.maximum(
-                3.0 * state.noise, 0.5 * np.abs(predicted))
-            use = held & snr_ok & agrees
-            next_spec[use] = self._u_spec[use] + (self._zd_spec[use] - state.spectrum[use]) / (
-                gain[use])
-            mask = mask | use
+        next_spec, source = self._next_spectrum(state, nsr)
+        mask = source != UpdateSource.HELD
         next_spec[~self._eligible] = 0.0
         next_spec[0] = next_spec[0].real
         next_u = np.fft.irfft(next_spec, n=self._n)
@@ -800,12 +962,150 @@ class MiicLearner:
         except ValueError:
             self._finished = True
             raise
-        step = Step(k, played, metrics, verdict, next_u.copy(), mask, nsr, self._dc_gain)
+        step = Step(k, played, metrics, verdict, next_u.copy(), mask, nsr, self._dc_gain,
+                    floor, gain_error, source, self._in_band & ~mask)
         self._history.append(step)
         self._u_spec = next_spec
         self._u = next_u
         self._iteration = k + 1
         return step
+
+    def _next_spectrum(self, state: SteadyState, nsr: np.ndarray) -> tuple[np.ndarray,
+                                                                           np.ndarray]:
+        """u_{k+1} on the rfft bins and the UpdateSource of each bin (see the class doc)."""
+        thr = nsr_threshold(self._nsr_safety)
+        u_spec, z_spec, zd_spec = self._u_spec, state.spectrum, self._zd_spec
+        z_mag, zd_mag = np.abs(z_spec), np.abs(zd_spec)
+        source = np.zeros(self._frequencies.shape, dtype=np.int8)
+        next_spec = np.array(u_spec, dtype=complex, copy=True)
+        # Eq. 2: a bin whose noise is too large against the desired output is held
+        trackable = self._in_band & (nsr < thr)
+        dividable = (z_mag >= self._min_output_fraction * zd_mag) & (z_mag > 0.0)
+        if self._method == "seed":
+            ratio = trackable & dividable
+            next_spec[ratio] = u_spec[ratio] * zd_spec[ratio] / z_spec[ratio]
+            source[ratio] = UpdateSource.RATIO
+        else:
+            ratio = self._combined_update(next_spec, source, trackable & dividable, trackable,
+                                          state)
+        gain = _low_frequency_gain(z_spec, u_spec, ratio, self._frequencies,
+                                   self._dc_gain_band_hz)
+        if gain is None and self._prior is not None and self._method == "adaptive":
+            gain = self._prior.dc_gain
+        if gain is not None:
+            self._dc_gain = gain
+        dc_ok = bool(nsr[0] < thr)
+        if dc_ok:
+            if self._dc_mode == "incremental":
+                next_spec[0] = u_spec[0] + (zd_spec[0] - z_spec[0]) / self._dc_gain
+                source[0] = UpdateSource.DC_GAIN
+            elif z_mag[0] > 0.0:
+                next_spec[0] = u_spec[0] * zd_spec[0] / z_spec[0]
+                source[0] = UpdateSource.RATIO
+        if self._method == "seed":
+            return next_spec, source
+
+        # bins with no usable gain of their own or from the probe: the lowest bins step with
+        # the DC gain, the others with the least-squares gain of their neighbours
+        rest = trackable & (source == UpdateSource.HELD)
+        low = rest & (self._frequencies <= self._dc_gain_band_hz)
+        if np.any(low):  # the lowest bins (drift-inflated noise) step with the DC gain
+            next_spec[low] = u_spec[low] + (zd_spec[low] - z_spec[low]) / self._dc_gain
+            source[low] = UpdateSource.DC_GAIN
+            rest &= ~low
+        if np.any(rest):
+            g, snr_ok = _neighbourhood_gain(u_spec, z_spec, state.noise, self._smoothing, thr)
+            # ...only where the bin's own output agrees with that gain within its noise
+            # (a true notch of the plant stays held).
+            predicted = g * u_spec
+            agrees = np.abs(z_spec - predicted) <= np.maximum(3.0 * state.noise,
+                                                              0.5 * np.abs(predicted))
+            use = rest & snr_ok & agrees
+            next_spec[use] = u_spec[use] + (zd_spec[use] - z_spec[use]) / g[use]
+            source[use] = UpdateSource.NEIGHBOURS
+        return next_spec, source
+
+    def _combined_update(self, next_spec: np.ndarray, source: np.ndarray, own_ok: np.ndarray,
+                         trackable: np.ndarray, state: SteadyState) -> np.ndarray:
+        """The "adaptive" Eq. 1 step u + (z_d - z) conj(G) / (|G|^2 + var G), in place.
+
+        Where the bin's own output is precise, G = z / u (Eq. 1, u z_d / z) or, from the
+        second trial on and where it is precise too, the secant gain. Elsewhere G is the
+        inverse-variance mean of the bin's own gain (variance |z_n|^2 / |u|^2, on ``own_ok``
+        bins), its neighbours' least-squares gain and the probe's (variance response_std^2,
+        where the probe is valid); where all are uncertain the step shrinks (a Wiener
+        inverse) instead of dividing by noise or holding the bin. Only ``trackable`` bins
+        (Eq. 2) move. Returns the bins whose own data dominated (for the DC gain estimate).
+        """
+        u_spec, z_spec, zd_spec = self._u_spec, state.spectrum, self._zd_spec
+        u_mag2 = np.abs(u_spec) ** 2
+        own_ok = own_ok & (u_mag2 > 0.0)
+        w_own = np.zeros(u_spec.shape)
+        g_num = np.zeros(u_spec.shape, dtype=complex)
+        safe_u = np.where(own_ok, u_spec, 1.0)
+        g_own = z_spec / safe_u
+        noise2 = np.asarray(state.noise, dtype=float) ** 2
+        exact_own = own_ok & (noise2 == 0.0)
+        inexact = own_ok & ~exact_own
+        w_own[inexact] = u_mag2[inexact] / noise2[inexact]
+        g_num[inexact] = w_own[inexact] * g_own[inexact]
+        # the least-squares gain of the neighbouring bins (the response is smooth on the scale
+        # of a few bins): noise variance of that mean plus the gains' own spread over the
+        # window beyond what the noise explains (its bias near sharp features)
+        g_nb, var_nb = _neighbourhood_estimate(u_spec, z_spec, noise2, self._smoothing)
+        nb = inexact & np.isfinite(var_nb) & (var_nb > 0.0)
+        w_nb = np.zeros(u_spec.shape)
+        w_nb[nb] = 1.0 / var_nb[nb]
+        g_num[nb] += w_nb[nb] * g_nb[nb]
+        w_prior = np.zeros(u_spec.shape)
+        prior = self._prior
+        if prior is not None:
+            std = prior.response_std
+            pv = prior.valid & trackable & np.isfinite(prior.response)
+            if std is not None:
+                pv &= np.isfinite(std) & (std > 0.0)
+                w_prior[pv] = 1.0 / std[pv] ** 2
+            else:  # hand-built response without its noise: weight as a 10 % estimate
+                w_prior[pv] = 1.0 / np.maximum(0.1 * np.abs(prior.response[pv]), 1e-300) ** 2
+            g_num[pv] += w_prior[pv] * prior.response[pv]
+        w = w_own + w_nb + w_prior
+        has = w > 0.0
+        g = np.zeros(u_spec.shape, dtype=complex)
+        var = np.full(u_spec.shape, np.inf)
+        g[has] = g_num[has] / w[has]
+        var[has] = 1.0 / w[has]
+        # a precise own gain (noise below the Eq. 2 threshold of the bin's output, or no noise
+        # at all) is used alone: the bare Eq. 1, whose fixed point also absorbs what repeats
+        # but is not linear in this bin's drive (distortion from the other bins)
+        precise = own_ok & (noise2 < nsr_threshold(self._nsr_safety) ** 2 * np.abs(z_spec) ** 2)
+        exact_own = exact_own | precise
+        g[exact_own], var[exact_own] = g_own[exact_own], 0.0
+        # from the second trial on, the secant gain (z_k - z_{k-1}) / (u_k - u_{k-1}) of the
+        # bin, where it is precise, replaces the ratio: it is the bin's incremental gain, free
+        # of the part of z that does not follow this bin's drive (distortion from the other
+        # bins, which the resonance amplifies where the drive is small)
+        if self._previous is not None:
+            u_prev, z_prev, noise2_prev = self._previous
+            du = u_spec - u_prev
+            du2 = np.abs(du) ** 2
+            ok = precise & (du2 > 0.0)
+            safe_du = np.where(ok, du, 1.0)
+            g_sec = (z_spec - z_prev) / safe_du
+            var_sec = (noise2 + noise2_prev) / np.where(ok, du2, 1.0)
+            thr = nsr_threshold(self._nsr_safety)
+            sec = ok & (var_sec < thr**2 * np.abs(g_sec) ** 2)
+            g[sec], var[sec] = g_sec[sec], 0.0
+        else:
+            sec = np.zeros(u_spec.shape, dtype=bool)
+        self._previous = (u_spec.copy(), z_spec.copy(), noise2.copy())
+        step = (has | exact_own) & (np.abs(g) > 0.0)
+        denom = np.abs(g[step]) ** 2 + var[step]
+        next_spec[step] = u_spec[step] + (zd_spec[step] - z_spec[step]) * np.conj(g[step]) / denom
+        own = exact_own | (w_own + w_nb > w_prior)
+        source[step & own] = UpdateSource.RATIO
+        source[step & ~own] = UpdateSource.PROBE
+        source[step & sec] = UpdateSource.SECANT
+        return step & own
 
     def _check_limits(self, u: np.ndarray, what: str) -> None:
         lo, hi = self._ao_limits

@@ -194,8 +194,10 @@ class _Data:
             return (float(g.attrs["spring_constant"]), float(g.attrs["invols_nm_per_volt"]) * 1e-9,
                     str(g.attrs.get("source", "record")))
         c = self.measurement.get("calibration", {})
-        return (float(c.get("spring_constant", 0.065)),
-                float(c.get("invols_nm_per_volt", 85.0)) * 1e-9,
+        if "spring_constant" not in c or "invols_nm_per_volt" not in c:
+            raise MissingData("no /calibration group and no calibration values in the "
+                              "record's measurement config: the deflection cannot be scaled")
+        return (float(c["spring_constant"]), float(c["invols_nm_per_volt"]) * 1e-9,
                 "configured values (no /calibration group)")
 
     def capture(self, site: str) -> dict[str, Any] | None:

@@ -381,8 +381,9 @@ class RunRecord:
     the end of the enclosing `transaction()`); between commits the file is closed."""
 
     def __init__(self, path: Path, *, durable: bool, steps: list[dict[str, Any]],
-                 claimed: dict[str, str], status: str):
+                 claimed: dict[str, str], status: str, lock: Any = None):
         self._path = path
+        self._lock = lock  # the RecordLock this writer took itself (released at close)
         self._durable = durable
         self._steps = steps
         self._claimed = claimed
@@ -397,17 +398,35 @@ class RunRecord:
     def create(cls, path: str | os.PathLike, *, config: Mapping[str, Any],
                seeds: Mapping[str, int], device: Mapping[str, Any],
                software_version: str | None, config_toml: str | None = None,
-               overwrite: bool = False, durable: bool = True) -> RunRecord:
+               overwrite: bool = False, durable: bool = True, lock: Any = None) -> RunRecord:
         """Create a new record with the run's config, seeds and device description.
 
         `config` is the nested config dict (stored as JSON), `config_toml` its TOML text if
         the run was configured from one. Refuses an existing `path` (RecordExistsError)
         unless `overwrite`. `durable=False` skips the fsyncs (still SIGKILL-safe, not
         power-loss-safe). `software_version=None` uses `spmdaq.__version__`.
+
+        The writer holds the record's lock (`spmdaq.record_guard.RecordLock`, sidecar
+        `<path>.lock`) until it is closed: a second writer gets RecordLockedError naming this
+        one. `lock` is a RecordLock of `path` the caller already holds (and releases itself).
         """
         path = Path(path).absolute()
         if software_version is None:
             software_version = _default_software_version()
+        own = _take_lock(path, lock)  # None: the caller's lock, the caller releases it
+        try:
+            return cls._create(path, config=config, seeds=seeds, device=device,
+                               software_version=software_version, config_toml=config_toml,
+                               overwrite=overwrite, durable=durable, lock=own)
+        except BaseException:
+            if own is not None:
+                own.release()
+            raise
+
+    @classmethod
+    def _create(cls, path: Path, *, config: Mapping[str, Any], seeds: Mapping[str, int],
+                device: Mapping[str, Any], software_version: str, config_toml: str | None,
+                overwrite: bool, durable: bool, lock: Any) -> RunRecord:
         if path.exists() and not overwrite:
             raise RecordExistsError(f"run record {path} already exists; pass overwrite=True "
                                     "or choose another path (resume with RunRecord.resume)")
@@ -470,18 +489,31 @@ class RunRecord:
         finally:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
-        return cls(path, durable=durable, steps=[], claimed={}, status=STATUS_INCOMPLETE)
+        return cls(path, durable=durable, steps=[], claimed={}, status=STATUS_INCOMPLETE,
+                   lock=lock)
 
     @classmethod
     def resume(cls, path: str | os.PathLike, *, software_version: str | None = None,
-               durable: bool = True) -> RunRecord:
+               durable: bool = True, lock: Any = None) -> RunRecord:
         """Reopen an incomplete record to append further steps.
 
         Refuses a complete record (RecordError). The last session's error is moved into the
         new session's log entry; groups written after the last completed step (an
-        interrupted step) may be written again.
+        interrupted step) may be written again. Takes the record's lock like `create`.
         """
         path = Path(path).absolute()
+        own = _take_lock(path, lock)  # None: the caller's lock, the caller releases it
+        try:
+            return cls._resume(path, software_version=software_version, durable=durable,
+                               lock=own)
+        except BaseException:
+            if own is not None:
+                own.release()
+            raise
+
+    @classmethod
+    def _resume(cls, path: Path, *, software_version: str | None, durable: bool,
+                lock: Any) -> RunRecord:
         reader = open_record(path)
         with reader:
             status, error = reader.status, reader.error
@@ -492,7 +524,7 @@ class RunRecord:
                               "complete record is not reopened: start a new run")
         claimed = {g: e["name"] for e in log for g in e.get("groups", [])}
         _remove_stale_tmp(path)
-        rec = cls(path, durable=durable, steps=log, claimed=claimed, status=status)
+        rec = cls(path, durable=durable, steps=log, claimed=claimed, status=status, lock=lock)
         entry = _session_entry("resume", software_version or _default_software_version())
         entry["resumed_after"] = {"status": status, "error": error,
                                   "steps": [e["name"] for e in log]}
@@ -735,6 +767,7 @@ class RunRecord:
         self._write(f"status {status!r}", op)
         self._status = status
         self._closed = True
+        self._release()
 
     def fail(self, message: str) -> None:
         """Mark the record incomplete with `message` as its error, then close the writer.
@@ -758,11 +791,18 @@ class RunRecord:
             self._status = STATUS_INCOMPLETE
         finally:
             self._closed = True
+            self._release()
 
     def close(self) -> None:
         """Stop writing. The file is already closed and committed; an unfinalized record
         stays "incomplete" and can be resumed."""
         self._closed = True
+        self._release()
+
+    def _release(self) -> None:
+        lock, self._lock = self._lock, None
+        if lock is not None:
+            lock.release()
 
     def __enter__(self) -> RunRecord:
         return self
@@ -783,6 +823,17 @@ class RunRecord:
                 f"steps={len(self._steps)}, closed={self._closed})")
 
 
+def _take_lock(path: Path, lock: Any) -> Any:
+    """A new writer lock of `path` (the writer's own), or None if the caller holds `lock`."""
+    from spmdaq.record_guard import RecordLock
+
+    if lock is None:
+        return RecordLock(path).acquire()
+    if not lock.held or Path(lock.record) != path:
+        raise RecordError(f"the lock handed to the writer of {path} is not held for it")
+    return None
+
+
 def _verify(path: Path, revision: int) -> None:
     """Re-open a just written file read-only: the commit must be a readable record."""
     with h5py.File(path, "r", locking=False) as f:
@@ -792,6 +843,31 @@ def _verify(path: Path, revision: int) -> None:
 
 
 # ------------------------------------------------------------------------ reader
+
+
+def _open_readonly(path: Path) -> h5py.File:
+    """h5py.File(path, "r"), with errors a user can read: FileNotFoundError,
+    PermissionError, or RecordError saying what is wrong with the file."""
+    try:
+        return h5py.File(path, "r", locking=False)
+    except OSError as exc:
+        if not path.exists():
+            raise FileNotFoundError(errno.ENOENT, "no such run record", str(path)) from None
+        if path.is_dir():
+            raise RecordError(f"{path} is a directory, not a run record") from None
+        if not os.access(path, os.R_OK):
+            raise PermissionError(errno.EACCES, "permission denied reading run record",
+                                  str(path)) from None
+        text = str(exc)
+        if "file signature not found" in text:
+            why = "not an HDF5 file"
+        elif "truncated file" in text:
+            m = re.search(r"eof = (\d+).*stored_eof = (\d+)", text)
+            why = (f"truncated HDF5 file ({m.group(1)} of {m.group(2)} bytes)" if m else
+                   "truncated HDF5 file")
+        else:
+            why = " ".join(text.split())
+        raise RecordError(f"cannot read run record {path}: {why}") from None
 
 
 class GroupData(dict):
@@ -829,15 +905,7 @@ class RecordReader:
         if self._file is not None:
             yield self._file
             return
-        try:
-            f = h5py.File(self._path, "r", locking=False)
-        except FileNotFoundError:
-            raise
-        except OSError as exc:
-            if not self._path.exists():
-                raise FileNotFoundError(errno.ENOENT, "no such run record",
-                                        str(self._path)) from exc
-            raise RecordError(f"cannot read run record {self._path}: {exc}") from exc
+        f = _open_readonly(self._path)
         try:
             yield f
         finally:
@@ -845,7 +913,7 @@ class RecordReader:
 
     def __enter__(self) -> RecordReader:
         if self._file is None:
-            self._file = h5py.File(self._path, "r", locking=False)
+            self._file = _open_readonly(self._path)
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -2,7 +2,7 @@
 
     with Stage.connect("socketcand://127.0.0.1:29536/can0") as stage:
         stage.move_to("sapphire", timeout=5.0)
-        reached = stage.approach(5e-9, max_travel=25e-6, timeout=10.0)
+        reached = stage.approach(0.1, max_travel=25e-6, timeout=10.0)  # 0.1 V of deflection
         stage.retract(1e-6, timeout=5.0)
 
 `Stage` runs over any python-can bus; `Stage.connect` opens python-can's own ``socketcand``
@@ -43,16 +43,22 @@ OP_RETRACT = 0x03
 OP_APPROACH = 0x04
 OP_CLEAR_FAULT = 0x05
 OP_TRIGGER = 0x06
+OP_MOVE_XY = 0x07
+OP_POSITION = 0x08
+OP_SITE_NAME = 0x09
 REPLY_ACK = 0x80
 REPLY_DONE = 0x81
 REPLY_STATUS = 0x82
+REPLY_POSITION = 0x83
+REPLY_SITE_NAME = 0x84
 REPLY_FAULT = 0x8F
 
 FLAG_IN_CONTACT = 0x01
 FLAG_BUSY = 0x02
 FLAG_FAULT = 0x04
 RESULT_SETPOINT_REACHED = 0x01
-SITE_CODES = {"pdms": 0, "sapphire": 1}
+SITE_CODES = {"pdms": 0, "sapphire": 1}  # the default sites; Stage.sites() reads the node's
+XY_LIMIT = 2**23 - 1  # nm: lateral coordinates are int24 nanometres
 APPROACH_TRAVEL_UNIT = 100e-9  # m per count of the approach's max-travel field
 
 FAULT_MESSAGES = {
@@ -69,7 +75,8 @@ FAULT_MESSAGES = {
     0x23: "over-temperature",
 }
 _OP_NAMES = {OP_STATUS: "status", OP_MOVE_TO_SITE: "move to site", OP_RETRACT: "retract",
-             OP_APPROACH: "approach", OP_CLEAR_FAULT: "clear fault", OP_TRIGGER: "trigger"}
+             OP_APPROACH: "approach", OP_CLEAR_FAULT: "clear fault", OP_TRIGGER: "trigger",
+             OP_MOVE_XY: "move xy", OP_POSITION: "position", OP_SITE_NAME: "site name"}
 _POLL = 0.05  # s, receiver wake-up period (bounds close() and link-loss detection)
 
 
@@ -248,6 +255,7 @@ class Stage:
         self._tcp = getattr(bus, "_SocketCanDaemonBus__socket", None)
         if not hasattr(socket, "MSG_DONTWAIT"):
             self._tcp = None
+        self._site_names: list[str] | None = None
         self._reader = threading.Thread(target=self._read_loop, name="stage-can-rx", daemon=True)
         self._reader.start()
 
@@ -277,16 +285,56 @@ class Stage:
         reply = self._transact(OP_STATUS, b"", timeout=timeout, expect=REPLY_STATUS)
         flags_site, fault, z_nm = struct.unpack("<BBi", reply[2:8])
         site_code = flags_site >> 4
-        site = next((name for name, code in SITE_CODES.items() if code == site_code), None)
+        names = self._site_names or list(SITE_CODES)
+        site = names[site_code] if site_code < len(names) else None
         return StageStatus(site=site, stage_z=z_nm / 1e9,
                            in_contact=bool(flags_site & FLAG_IN_CONTACT),
                            busy=bool(flags_site & FLAG_BUSY), fault=fault)
 
+    def sites(self, timeout: float = 1.0) -> list[str]:
+        """The site names the node publishes (site code = index), read once and cached."""
+        if self._site_names is None:
+            names: list[str] = []
+            count, code = 1, 0
+            while code < count:
+                raw = b""
+                for chunk in range(22):  # names of up to 64 bytes
+                    reply = self._transact(OP_SITE_NAME, bytes([code, chunk]), timeout=timeout,
+                                           expect=REPLY_SITE_NAME)
+                    count = reply[3]
+                    part = reply[5:8]
+                    raw += part.rstrip(b"\0")
+                    if b"\0" in part:
+                        break
+                names.append(raw.decode("utf-8", "replace"))
+                code += 1
+            self._site_names = names
+        return list(self._site_names)
+
     def move_to(self, site: str, timeout: float = 10.0) -> None:
-        """Lateral move to `site` ('pdms' or 'sapphire'); the stage must be retracted."""
-        if site not in SITE_CODES:
-            raise StageArgumentError(f"unknown site {site!r}: expected one of {list(SITE_CODES)}")
-        self._motion(OP_MOVE_TO_SITE, bytes([SITE_CODES[site]]), timeout)
+        """Lateral move to `site` (a name of `sites()`, e.g. 'pdms' or 'sapphire'), to the
+        site's origin x, y = 0; the stage must be retracted."""
+        names = self.sites()
+        if site not in names:
+            raise StageArgumentError(f"unknown site {site!r}: expected one of {names}")
+        self._motion(OP_MOVE_TO_SITE, bytes([names.index(site)]), timeout)
+
+    def move_xy(self, x: float, y: float, timeout: float = 10.0) -> None:
+        """Fine lateral move to (x, y) m in the current site's coordinates (nm resolution,
+        +/- 8.38 mm); the stage must be retracted."""
+        args = b""
+        for name, v in (("x", x), ("y", y)):
+            nm = round(v * 1e9)
+            if not -XY_LIMIT - 1 <= nm <= XY_LIMIT:
+                raise StageArgumentError(f"{name} = {v!r} m out of +/- 8.38 mm")
+            args += nm.to_bytes(3, "little", signed=True)
+        self._motion(OP_MOVE_XY, args, timeout)
+
+    def position(self, timeout: float = 1.0) -> tuple[float, float]:
+        """The lateral position (x, y) in m within the current site."""
+        reply = self._transact(OP_POSITION, b"", timeout=timeout, expect=REPLY_POSITION)
+        return (int.from_bytes(reply[2:5], "little", signed=True) / 1e9,
+                int.from_bytes(reply[5:8], "little", signed=True) / 1e9)
 
     def retract(self, distance: float, timeout: float = 10.0) -> None:
         """Move the coarse z motor down by `distance` (m, 1 nm .. 2.1 m, nm resolution)."""
@@ -296,19 +344,22 @@ class Stage:
         self._motion(OP_RETRACT, struct.pack("<i", nm), timeout)
 
     def approach(self, setpoint: float, max_travel: float, timeout: float = 60.0) -> bool:
-        """Move up until the deflection reaches `setpoint` (m) or `max_travel` (m) is used.
+        """Move up until the deflection signal reaches `setpoint` (V on the DAQ's deflection
+        input) or `max_travel` (m) is used.
 
-        `setpoint` has pm resolution (1 pm .. 2.1 mm); `max_travel` is rounded to 100 nm
+        The stage stops on measured volts: convert a load in metres with the host's own
+        calibrated sensitivity first (`setpoint = load_m / invols_m_per_V`).
+        `setpoint` has 1 uV resolution (1 uV .. 2147 V); `max_travel` is rounded to 100 nm
         (100 nm .. 6.55 mm). Returns True if the setpoint was reached.
         """
-        pm = round(setpoint * 1e12)
+        uv = round(setpoint * 1e6)
         counts = round(max_travel / APPROACH_TRAVEL_UNIT)
-        if not 1 <= pm <= 2**31 - 1:
-            raise StageArgumentError(f"approach setpoint {setpoint!r} m out of 1 pm .. 2.1 mm")
+        if not 1 <= uv <= 2**31 - 1:
+            raise StageArgumentError(f"approach setpoint {setpoint!r} V out of 1 uV .. 2147 V")
         if not 1 <= counts <= 0xFFFF:
             raise StageArgumentError(f"approach max travel {max_travel!r} m out of 100 nm .. "
                                      f"6.55 mm")
-        done = self._motion(OP_APPROACH, struct.pack("<iH", pm, counts), timeout)
+        done = self._motion(OP_APPROACH, struct.pack("<iH", uv, counts), timeout)
         return bool(done[3] & RESULT_SETPOINT_REACHED)
 
     def clear_fault(self, timeout: float = 1.0) -> None:
@@ -453,7 +504,7 @@ class Stage:
 
 def _valid_reply(reply: bytes, op: int) -> bool:
     kind = reply[0]
-    if kind == REPLY_STATUS:
+    if kind in (REPLY_STATUS, REPLY_POSITION, REPLY_SITE_NAME):
         return len(reply) == 8
     if kind in (REPLY_ACK, REPLY_DONE):
         return len(reply) == (3 if kind == REPLY_ACK else 8) and reply[2] == op

@@ -109,17 +109,31 @@ def test_complex_compliance_is_jw_times_laplace_of_creep(omega):
     assert 1j * omega * laplace == pytest.approx(SEED_PDMS.complex_compliance(omega), rel=1e-6)
 
 
-def test_function_forms_match_methods_and_keep_shape():
+def test_function_forms_follow_the_published_formulas_and_keep_shape():
+    """The array functions against the formulas summed term by term in plain Python:
+    J(t) = J0 + sum Ji exp(-t/tau_i), J*(w) = J0 + sum Ji (j w tau_i)/(1 + j w tau_i),
+    1/J(0) = 617.28 kPa and 1/J0 = 109.77 kPa for the seed table."""
+    import cmath
+    import math
+
+    terms = list(zip(SEED_JI.tolist(), SEED_TAU.tolist(), strict=True))
     t = np.linspace(0, 0.1, 12).reshape(3, 4)
     j = creep_compliance(t, SEED_J0, SEED_JI, SEED_TAU)
     assert j.shape == (3, 4)
-    np.testing.assert_array_equal(j, SEED_PDMS.creep_compliance(t))
+    by_hand = [[SEED_J0 + sum(ji * math.exp(-tt / tau) for ji, tau in terms) for tt in row]
+               for row in t.tolist()]
+    np.testing.assert_allclose(j, by_hand, rtol=1e-13)
     w = np.array([[1.0, 10.0], [100.0, 1000.0]])
-    np.testing.assert_array_equal(
-        complex_compliance(w, SEED_J0, SEED_JI, SEED_TAU), SEED_PDMS.complex_compliance(w)
-    )
-    assert instantaneous_modulus(SEED_J0, SEED_JI, SEED_TAU) == SEED_PDMS.instantaneous_modulus()
-    assert relaxed_modulus(SEED_J0, SEED_JI, SEED_TAU) == SEED_PDMS.relaxed_modulus()
+    jstar = complex_compliance(w, SEED_J0, SEED_JI, SEED_TAU)
+    assert jstar.shape == (2, 2)
+    by_hand = [[SEED_J0 + sum(ji * (1j * ww * tau) / (1 + 1j * ww * tau) for ji, tau in terms)
+                for ww in row] for row in w.tolist()]
+    np.testing.assert_allclose(jstar, by_hand, rtol=1e-13)
+    assert abs(cmath.phase(jstar[1, 1])) > 0  # the lossy part is there
+    assert instantaneous_modulus(SEED_J0, SEED_JI, SEED_TAU) == pytest.approx(
+        1 / (9.11e-6 - 2.08e-6 - 1.53e-6 - 1.51e-6 - 2.37e-6), rel=1e-12)
+    assert instantaneous_modulus(SEED_J0, SEED_JI, SEED_TAU) == pytest.approx(617.28e3, rel=1e-5)
+    assert relaxed_modulus(SEED_J0, SEED_JI, SEED_TAU) == pytest.approx(1 / 9.11e-6, rel=1e-12)
 
 
 def test_series_is_frozen_and_read_only():

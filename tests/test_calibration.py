@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -20,8 +22,13 @@ from spmdaq.calibration import (
     sho_psd,
     thermal_spring_constant,
 )
+from spmdaq.measure_config import load_measure_config
 
-BASE = firmware_sim.load_config()
+# The numerics are checked on the seed's idealisation (no AI filter, no adhesion, paraboloid);
+# the realistic default bench's thermal fit through its AI filter has its own test below.
+REALISTIC = firmware_sim.load_config()
+BASE = firmware_sim.config.parse_config(
+    load_measure_config(Path(firmware_sim.__file__).parent / "configs" / "seed_ideal.toml")[1])
 STIFF_PDMS = {"samples.pdms.J0": 3e-6, "samples.pdms.Ji": [-0.5e-6, -0.4e-6, -0.4e-6, -0.6e-6]}
 OTHER_CANTILEVER = {"cantilever.spring_constant": 0.2, "cantilever.invols_nm_per_volt": 60.0}
 
@@ -61,11 +68,17 @@ def test_thermal_spring_constant_matches_emulator(overrides):
     assert fit.resonance_hz == pytest.approx(cfg["cantilever.free_resonance_hz"], rel=0.02)
     assert fit.quality_factor == pytest.approx(cfg["cantilever.quality_factor"], rel=0.15)
     # the white floor is the sensor noise (one-sided 2 sigma^2 / fs) plus ADC quantisation
-    sensor = 2 * cfg["noise.deflection_rms"] ** 2 / cfg["daq.sample_rate"]
+    # (lsb^2 / 12), and the fitted floor also takes up the aliased thermal tail that the
+    # continuous SHO model leaves out near Nyquist: +19 % at 10 kHz, +37 % at 15 kHz here
+    fs = cfg["daq.sample_rate"]
+    sensor = 2 * cfg["noise.deflection_rms"] ** 2 / fs
     lsb_m = 20.0 / 2**16 * cfg["cantilever.invols_nm_per_volt"] * 1e-9
-    quant = 2 * lsb_m**2 / 12 / cfg["daq.sample_rate"]
-    assert fit.white_noise_psd == pytest.approx(sensor + quant, rel=0.5)
-    assert fit.mean_square == pytest.approx(BOLTZMANN * 295.0 / fit.spring_constant)
+    quant = 2 * lsb_m**2 / 12 / fs
+    alias = 0.30 if cfg["cantilever.free_resonance_hz"] <= 10e3 else 0.45
+    assert 0.95 < fit.white_noise_psd / (sensor + quant) < 1 + alias
+    # the thermal mean square is the data's variance less the white floor's share
+    # (floor x fs / 2), read off the samples, not from the fitted k
+    assert fit.mean_square == pytest.approx(np.var(d) - fit.white_noise_psd * fs / 2, rel=0.02)
     assert fit.n_averages > 50
     assert fit.freq_hz.shape == fit.psd.shape == fit.model_psd.shape
     assert fit.band[0] <= fit.freq_hz[0] and fit.freq_hz[-1] <= fit.band[1]
@@ -191,6 +204,21 @@ def test_invols_and_contact_on_sapphire(overrides):
         assert abs(c.baseline_offset) < 0.1e-9
 
 
+@pytest.mark.parametrize("overrides", [{}, {"cantilever.spring_constant": 0.2, "noise.seed": 2}],
+                         ids=["default", "k0.2"])
+def test_thermal_fit_through_the_realistic_ai_filter(overrides):
+    """The default bench reads the deflection through a 20 kHz 4th-order Butterworth: told the
+    corner, the fit still finds the configured k, f0 and Q (the host knows its DAQ's filter)."""
+    cfg = REALISTIC.replace(**overrides)
+    assert cfg["daq.ai_filter_hz"] > 0
+    d = _free_deflection(cfg)
+    fit = thermal_spring_constant(d, cfg["daq.sample_rate"], cfg["cantilever.temperature"],
+                                  ai_filter_hz=cfg["daq.ai_filter_hz"])
+    assert fit.spring_constant == pytest.approx(cfg["cantilever.spring_constant"], rel=0.05)
+    assert fit.resonance_hz == pytest.approx(cfg["cantilever.free_resonance_hz"], rel=0.02)
+    assert fit.quality_factor == pytest.approx(cfg["cantilever.quality_factor"], rel=0.15)
+
+
 # --------------------------------------------------------------------------------------------
 # Contact point on PDMS
 
@@ -247,3 +275,54 @@ def test_contact_point_rejects_bad_input():
         contact_point(z, noise[:-1])
     with pytest.raises(ValueError, match="fit_fraction"):
         invols_from_force_curve(z, noise, fit_fraction=(0.9, 0.2))
+
+
+# --------------------------------------------------------------------------------------------
+# End to end: the host calibrates what it measures, never falls back silently
+
+
+OTHER_PROBE = """
+[cantilever]
+spring_constant = 0.09
+invols_nm_per_volt = 70.0
+tip_radius = 75e-9
+[analysis]
+tip_radius = 75e-9
+[excitation]
+duration = 1.0
+[calibration]
+thermal_duration = 8.0
+"""
+
+
+def test_measure_calibrates_a_probe_unlike_the_configured_one(tmp_path):
+    """A cantilever of 0.09 N/m and 70 nm/V with a 75 nm tip (the operator's imaged radius is
+    configured; k and invols are not): `spmdaq measure` must report calibrated values near
+    the probe's, and moduli of the seed's PDMS table. A run that fell back to the configured
+    0.065 N/m / 85 nm/V (calibration skipped or bypassed) is 28 % / 21 % off and fails here."""
+    import json
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "probe.toml"
+    cfg.write_text(OTHER_PROBE)
+    out = tmp_path / "out.json"
+    proc = subprocess.run([sys.executable, "-m", "spmdaq", "measure", "--config", str(cfg),
+                           "--out", str(tmp_path / "run.h5"), "--json", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    c = r["calibration"]
+    print(f"calibration {c}; moduli {r['moduli']}")
+    assert c["source"] == "calibrated"
+    assert c["spring_constant"] == pytest.approx(0.09, rel=0.05)
+    assert c["invols_nm_per_volt"] == pytest.approx(70.0, rel=0.02)
+    j0, ji = 9.11e-6, [-2.08e-6, -1.53e-6, -1.51e-6, -2.37e-6]  # the emulated PDMS
+    assert r["moduli"]["relaxed"] == pytest.approx(1 / j0, rel=0.05)
+    assert r["moduli"]["instantaneous"] == pytest.approx(1 / (j0 + sum(ji)), rel=0.05)
+    # and the terminal ends with that result (spmdaq/measure_view.py)
+    shown = proc.stdout.strip().splitlines()
+    assert shown[-1] == f"  record  {tmp_path / 'run.h5'}"
+    assert any(ln.startswith("  instantaneous modulus 1/J(0)  ") and " ± " in ln for ln in shown)
+    assert any(ln.startswith("  relaxed modulus 1/J(inf)      ") and " ± " in ln for ln in shown)
+    assert "0/None" not in proc.stderr

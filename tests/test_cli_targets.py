@@ -34,7 +34,7 @@ def test_stage_moves_over_can_and_changes_the_plant():
         stage = dev.stage
         st = stage.status()
         assert st.site == "pdms" and not st.in_contact
-        assert stage.approach(10e-9, max_travel=25e-6, timeout=30)
+        assert stage.approach(0.12, max_travel=25e-6, timeout=30)
         assert stage.status().in_contact
         cap = dev.acquire(np.zeros(2000), sample_rate=50e3)
         defl_nm = cap.volts["deflection"] * 85
@@ -45,7 +45,7 @@ def test_stage_moves_over_can_and_changes_the_plant():
         stage.retract(2e-6, timeout=30)
         stage.move_to("sapphire", timeout=30)
         assert stage.status().site == "sapphire"
-        assert stage.approach(10e-9, max_travel=25e-6, timeout=30)
+        assert stage.approach(0.12, max_travel=25e-6, timeout=30)
         assert stage.status().in_contact
 
 

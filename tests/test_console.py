@@ -449,14 +449,14 @@ def test_console_in_a_pty_learns_stops_safely_and_reports_a_lost_target(emulated
 
 
 def test_console_in_a_pty_measures_and_shows_the_prony_table(emulated, tmp_path):
-    pytest.importorskip("spmdaq.measure", reason="spmdaq.measure has not landed yet")
-    pytest.importorskip("spmdaq.record", reason="spmdaq.record has not landed yet")
-    pytest.importorskip("spmdaq.analysis.pipeline", reason="the analysis has not landed yet")
     from spmdaq.record import open_record
 
     config = tmp_path / "reduced.toml"
+    # the host's [analysis] defaults describe the default (realistic) bench: spherical tip,
+    # tip-scanning piezo, oscillator cantilever; on a TCP target the host cannot read these
+    # from the emulator's configuration as `spmdaq measure` does for emu://
     config.write_text("[excitation]\nduration = 0.5\n[miic]\nmax_iterations = 3\n"
-                      "[calibration]\nthermal_duration = 1.0\n")
+                      "[calibration]\nthermal_duration = 2.0\n")
     out = tmp_path / "bench.h5"
     with emulated("--tcp", "127.0.0.1:0", "--clock", "freerun") as (url, proc):
         child, screen = spawn_console(url, tmp_path)
@@ -473,11 +473,18 @@ def test_console_in_a_pty_measures_and_shows_the_prony_table(emulated, tmp_path)
             with open_record(out) as rec:
                 assert rec.complete
                 result = rec.json("analysis", "result")
+            # the screen shows what the analysis wrote to the record ...
             assert j0 == pytest.approx(result["prony"]["J0"], rel=1e-4)
             assert float(inst.group(1)) * 1e3 == pytest.approx(
                 result["moduli"]["instantaneous"], rel=1e-3)
-            assert float(relax.group(1)) * 1e3 == pytest.approx(1 / j0, rel=1e-3)
-            assert 0.5 * SEED_J0 < j0 < 2 * SEED_J0  # the emulated PDMS is the seed's
+            assert float(relax.group(1)) * 1e3 == pytest.approx(
+                result["moduli"]["relaxed"], rel=1e-3)
+            # ... and that is the emulated PDMS (the seed's Prony table), measured: 1/J(0) =
+            # 617.3 kPa and 1/J0 = 109.8 kPa from the table; this reduced run lands within 1 %
+            assert float(inst.group(1)) * 1e3 == pytest.approx(1 / (SEED_J0 + sum(SEED_JI)),
+                                                                rel=0.05)
+            assert float(relax.group(1)) * 1e3 == pytest.approx(1 / SEED_J0, rel=0.05)
+            assert j0 == pytest.approx(SEED_J0, rel=0.05)
             proc.kill()
             proc.wait(10)
             screen.wait(r"lost the target")
@@ -485,3 +492,25 @@ def test_console_in_a_pty_measures_and_shows_the_prony_table(emulated, tmp_path)
         finally:
             if child.isalive():
                 child.terminate(force=True)
+
+
+def test_library_log_records_reach_the_log_as_one_line_without_traceback():
+    """python-can's socketcand puts a formatted traceback into its error text when the
+    target drops the link: the operator sees the first line only, no 'Traceback'."""
+    import logging
+
+    from spmdaq.console.app import _LogToConsole
+
+    got = []
+    handler = _LogToConsole(type("S", (), {"log": lambda self, lv, t: got.append((lv, t))})())
+    log = logging.getLogger("can.interfaces.socketcand.test")
+    log.addHandler(handler)
+    log.propagate = False
+    try:
+        log.error("Failed to receive: [Errno 104] Connection reset by peer  Traceback (most "
+                  "recent call last):\n  File \"socketcand.py\", line 285\nConnectionResetError")
+        log.info("not shown")
+    finally:
+        log.removeHandler(handler)
+    assert got == [("error", "can.interfaces.socketcand.test: Failed to receive: [Errno 104] "
+                             "Connection reset by peer")]

@@ -87,7 +87,7 @@ def test_host_refuses_out_of_limit_waveforms_and_sends_nothing(dev):
 
 def test_deflection_limit_aborts_and_keeps_what_was_captured(dev):
     dev.reset(0)
-    assert dev.stage.approach(5e-9, max_travel=25e-6, timeout=30)
+    assert dev.stage.approach(0.06, max_travel=25e-6, timeout=30)  # 0.06 V: 5 nm at 85 nm/V
     dev.set_limits(Limits(-10.0, 10.0, 1.0, 0.2))  # 17 nm of deflection
     try:
         ao = np.linspace(0, 2.0, 20_000)  # presses the sample into the tip

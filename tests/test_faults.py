@@ -120,12 +120,12 @@ def test_stage_fault_is_typed_and_clears(tmp_path):
     emu = parse_config({"faults": {"stage_fault_at_motion": 1}})
     with spmdaq.open("emu://", config=emu) as dev:
         with pytest.raises(StageFault) as err:
-            dev.stage.approach(10e-9, max_travel=25e-6, timeout=30)
+            dev.stage.approach(0.12, max_travel=25e-6, timeout=30)
         assert err.value.code == 0x20 and err.value.latched
         with pytest.raises(StageFault):
             dev.stage.move_to("sapphire", timeout=10)  # latched until cleared
         dev.stage.clear_fault()
-        assert dev.stage.approach(10e-9, max_travel=25e-6, timeout=30)
+        assert dev.stage.approach(0.12, max_travel=25e-6, timeout=30)
 
 
 def test_fault_config_is_checked():

@@ -30,6 +30,7 @@ from spmdaq.protocol import (
     CommitWaveform,
     Configure,
     Credit,
+    EmptyFrameError,
     ErrorCode,
     ErrorReply,
     Fetch,
@@ -65,8 +66,6 @@ from tests.conftest import emulate
 AO_RANGE = (-10.0, 10.0)
 ANSWER_TIMEOUT = 2.0  # s: the liveness bound of the brief
 REQUEST_TYPES = [t for t in MsgType if t < 0x80]
-KNOWN_HOLD_BUG = {"hits": 0}  # reset hold outside later limits (see check_target)
-KNOWN_CONFIGURE_BUG = {"hits": 0}  # CONFIGURE <= 20 kHz answered INTERNAL (see its test)
 ACCEPTED: dict[str, int] = {}  # requests the target accepted during (c), by name
 
 
@@ -82,9 +81,15 @@ class RawTarget:
 
     Requests are stop-and-wait with a tracked seq; async frames and errors for earlier
     garbage are collected while waiting for the reply to the current request.
+
+    Stale replies cannot be mistaken for the reply to HELLO: every byte sent also goes
+    through a mirror of the target's decoder, so the seq of every frame (or framing error)
+    the target may still answer is known, and `hello` draws its seq (from its own seeded
+    generator) outside that set. Replies come back in request order, so once HELLO is
+    answered nothing older is pending.
     """
 
-    def __init__(self, url: str, proc=None):
+    def __init__(self, url: str, proc=None, seed: int = 0):
         host, port = url.removeprefix("tcp://").rsplit(":", 1)
         self.proc = proc
         self.sock = socket.create_connection((host, int(port)), timeout=ANSWER_TIMEOUT)
@@ -95,11 +100,17 @@ class RawTarget:
         self.errors: dict[str, int] = {}  # ERROR replies seen, by code name
         self.frames_sent = 0
         self.internal: list[str] = []  # INTERNAL errors: a target bug each
+        self.rng = random.Random(seed)  # the only source of HELLO seqs
+        self._mirror = FrameDecoder()  # what the target's decoder makes of the bytes sent
+        self.pending: set[int] = set()  # seqs the target may still answer
 
     def close(self) -> None:
         self.sock.close()
 
     def send(self, data: bytes, frames: int = 1) -> None:
+        for item in self._mirror.feed(data):
+            if not isinstance(item, EmptyFrameError):  # empty frames are dropped unanswered
+                self.pending.add(item.seq)
         self.sock.sendall(data)
         self.frames_sent += frames
 
@@ -125,10 +136,7 @@ class RawTarget:
                 err, name = None, "unparsable"
             self.errors[name] = self.errors.get(name, 0) + 1
             if err is not None and err.code == ErrorCode.INTERNAL:
-                if err.request_type == MsgType.CONFIGURE and "Nyquist" in err.message:
-                    KNOWN_CONFIGURE_BUG["hits"] += 1  # test_configure_low_rates_...
-                else:
-                    self.internal.append(f"{err.request_type:#04x}: {err.message}")
+                self.internal.append(f"{err.request_type:#04x}: {err.message}")
 
     def wait_reply(self, seq: int, timeout: float = ANSWER_TIMEOUT) -> Frame:
         """First non-async frame with header seq `seq`; everything before it is counted."""
@@ -151,11 +159,18 @@ class RawTarget:
         return decode_message(self.wait_reply(seq, timeout))
 
     def hello(self, seq: int | None = None) -> None:
-        """Flush any partial frame, then HELLO: afterwards the session is in sync."""
-        seq = random.randrange(1 << 16) if seq is None else seq
-        self.send(b"\x00" + Hello(1, 1).encode(seq), frames=0)
+        """Flush any partial frame, then HELLO with a seq no pending reply carries: afterwards
+        the session is in sync."""
+        self.send(b"\x00", frames=0)  # ends any partial frame (its error joins `pending`)
+        if seq is None:
+            seq = self.rng.randrange(1 << 16)
+            while seq in self.pending:
+                seq = self.rng.randrange(1 << 16)
+        assert seq not in self.pending, f"HELLO seq {seq} may be answered by a stale reply"
+        self.send(Hello(1, 1).encode(seq), frames=0)
         reply = self.wait_reply(seq)
         assert reply.msg_type == MsgType.HELLO_REPLY, f"HELLO answered by type {reply.msg_type}"
+        self.pending.clear()  # everything sent before HELLO was answered before it
         self.seq = (seq + 1) & 0xFFFF
 
 
@@ -175,13 +190,10 @@ def check_target(target: RawTarget, strict_hold: bool = True) -> StatusReply:
     status = target.request(Status())
     assert isinstance(status, StatusReply), status
     assert status.limits == limits, f"STATUS limits {status.limits} != GET_LIMITS {limits}"
-    if strict_hold and not hold_within(status.ao_hold_code, limits):
-        # The RESET hold (code 0, no sample output since) under limits excluding 0 V is the
-        # known SET_LIMITS bug (test_set_limits_keeps_the_held_value_inside): counted only.
-        assert status.sample_counter == 0 and status.ao_hold_code == 0, (
+    if strict_hold:
+        assert hold_within(status.ao_hold_code, limits), (
             f"AO hold code {status.ao_hold_code} ({hold_volts(status.ao_hold_code):.4f} V) "
             f"outside the limits in force [{limits.ao_min_v}, {limits.ao_max_v}] V")
-        KNOWN_HOLD_BUG["hits"] += 1
     return status
 
 
@@ -616,9 +628,7 @@ def test_random_requests_never_break_the_limits(target, seq):
 
 def test_the_fuzzing_reached_every_check(target):
     """The examples above got past framing into the handlers: the fuzzer is not blind."""
-    print(f"errors by code {target.errors}; accepted {ACCEPTED}; "
-          f"reset hold outside later limits {KNOWN_HOLD_BUG['hits']}x, "
-          f"CONFIGURE answered INTERNAL {KNOWN_CONFIGURE_BUG['hits']}x")
+    print(f"errors by code {target.errors}; accepted {ACCEPTED}")
     for code in ("BAD_COBS", "BAD_CRC", "TRUNCATED", "OVERSIZED", "BAD_MAGIC", "BAD_LENGTH",
                  "OUT_OF_ORDER_SEQ", "BAD_STATE", "OUT_OF_RANGE", "LIMIT_VIOLATION",
                  "CHECKSUM_MISMATCH", "UNKNOWN_TYPE"):
@@ -649,20 +659,20 @@ def test_set_limits_keeps_the_held_value_inside(target):
         _restore(target)
 
 
-@pytest.mark.parametrize("rate", [10e3, 15e3, 20e3, 25e3])
+@pytest.mark.parametrize("rate", [9_999.0, 10e3, 15e3, 20_200.0, 25e3, 200e3, 200_001.0])
 def test_configure_low_rates_follow_the_advertised_range(target, rate):
-    """The plant's modes must stay below Nyquist, and IDENTIFY says where that ends."""
+    """IDENTIFY's range is the clock's (20 MHz / 100..2000): inside it CONFIGURE answers the
+    nearest producible rate, outside it OUT_OF_RANGE; never INTERNAL."""
     target.hello()
     ident = target.request(Identify())
-    assert ident.sample_rate_min_hz > 20e3  # the 10 kHz free cantilever needs > 20 kS/s
-    before = KNOWN_CONFIGURE_BUG["hits"]
+    assert (ident.sample_rate_min_hz, ident.sample_rate_max_hz) == (10e3, 200e3)
     reply = target.request(Configure(rate, 0, 0, 1000, 1))
-    KNOWN_CONFIGURE_BUG["hits"] = before  # judged here, not counted as fuzz noise
     try:
-        if rate < ident.sample_rate_min_hz:
+        if not ident.sample_rate_min_hz <= rate <= ident.sample_rate_max_hz:
             assert isinstance(reply, ErrorReply) and reply.code == ErrorCode.OUT_OF_RANGE
         else:
             assert not isinstance(reply, ErrorReply), reply
+            assert reply.sample_rate_hz == 20e6 / round(20e6 / rate)
     finally:
         target.request(Configure(50e3, 0, 0, 1000, 1))
 

@@ -40,7 +40,14 @@ def test_default_measurement_meets_the_seed(tmp_path):
     r = run_measure(tmp_path)
     miic = r["miic"]
     errors = miic["rms_error"]
-    assert miic["converged"] and errors[-1] <= 0.01 and miic["iterations"] <= 11
+    # the twin's thermal force in contact puts MIIC's noise floor (~1.1 %) above its 1 % target:
+    # it must stop there (verdict noise_floor), within 1.5x the floor, not iterate past it
+    floor = miic["noise_floor"]
+    assert 0.002 < floor < 0.03
+    assert miic["verdict"] in ("converged", "noise_floor"), miic["verdict"]
+    assert errors[-1] <= max(0.01, 1.5 * floor) and miic["iterations"] <= 11
+    if miic["verdict"] == "noise_floor":
+        assert floor > 0.01
     assert min(errors[:6]) <= 0.04  # 4 % within 5 iterations (trials u_0..u_5)
     assert len(miic["rms_error_full_band"]) == len(miic["max_error"]) == len(errors)
     assert r["calibration"]["spring_constant"] == pytest.approx(0.065, rel=0.05)

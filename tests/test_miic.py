@@ -301,7 +301,9 @@ def test_learner_history_and_protocol(noise_free_run):
 
 def test_first_trial_stays_in_contact_while_dc_inverse_would_not(excitation):
     plant = SyntheticPlant()
-    response, choice = probe_and_choose(plant, excitation)
+    response, _ = probe_and_choose(plant, excitation)
+    choice = choose_alpha(response, excitation.copy, per_bin=False)  # the seed's scalar rule
+    assert choice.alpha_spectrum is None
     assert choice.dc_gain == pytest.approx(50e-9, rel=0.15)
     assert choice.peak_gain > 10 * choice.dc_gain  # the 3.7 kHz resonance, seen by the probe
     assert abs(choice.alpha) * choice.peak_gain <= 1.0 + 1e-12  # no bin amplified above z_d
@@ -507,3 +509,158 @@ def test_constructor_validation():
     learner = MiicLearner(zd, **base)
     with pytest.raises(ValueError, match="expected|does not split"):
         learner.update(np.zeros(3 * 999))
+
+
+# --- issue 14: lightly damped scanners and bands past twice the resonance ---------------------
+# New names are looked up on the module at test time, so that this file also runs against the
+# learner before issue 14 (copied to a temp module) and shows these tests failing there.
+
+import spmdaq.miic as miic_module  # noqa: E402
+
+
+def learn_like_the_plan(plant, exc, cutoff, *, max_iterations=7, **kwargs):
+    """Probe, first trial, learn: the steps of spmdaq.plans.broadband.learn."""
+    probe = 0.5 + band_limited_white_noise(exc.copy_length, FS, cutoff, 5e-3, seed=7)
+    response = estimate_frequency_response(
+        probe, plant.measure(probe), copies=3, sample_rate=FS, cutoff_hz=cutoff
+    )
+    choice = choose_alpha(response, exc.copy)
+    per_bin = getattr(choice, "alpha_spectrum", None)
+    first = {"alpha": choice.alpha} if per_bin is None else {"alpha": per_bin, "prior": response}
+    learner = MiicLearner.from_excitation(
+        exc, dc_input=choice.dc_input, ao_limits=AO, max_iterations=max_iterations,
+        **{**first, **kwargs},
+    )
+    u = learner.first_input()
+    measured = []
+    while True:
+        z = plant.measure(u)
+        measured.append(z)
+        step = learner.update(z)
+        if step.done:
+            return learner, measured, choice
+        u = step.next_input
+
+
+# (plant keywords, band): damping ratio 0.01 (Q = 50) and 0.005 (Q = 100) at the seed's band,
+# and the band at twice the resonance
+HARD_PLANTS = [
+    ({"zeta": 0.01}, 4500.0),
+    ({"zeta": 0.005}, 4500.0),
+    ({"zeta": 0.03}, 7400.0),
+    ({"zeta": 0.01}, 7400.0),
+]
+
+
+@pytest.mark.parametrize(("plant_kw", "cutoff"), HARD_PLANTS,
+                         ids=["zeta0.01", "zeta0.005", "2x_resonance", "zeta0.01_2x_resonance"])
+def test_lightly_damped_and_wide_band_converge_within_four_trials(plant_kw, cutoff):
+    # Before issue 14 these stalled at 5-40 % after 7 trials (first trial scaled by 1/max|G|,
+    # off-resonance bins buried in noise and held, distortion amplified by the resonance).
+    exc = design_excitation(duration=COPY_S, seed=3, cutoff_hz=cutoff)
+    plant = SyntheticPlant(noise_rms=0.02e-9, seed=5, **plant_kw)
+    learner, measured, _ = learn_like_the_plan(plant, exc, cutoff)
+    errors = [s.metrics.in_band for s in learner.history]
+    assert learner.history[-1].verdict is Verdict.CONVERGED
+    assert len(errors) <= 4 and errors[-1] < 0.01  # below 1 % in-band within 4 trials
+    assert all(z.min() > 0.5e-9 for z in measured)  # the tip never left the surface
+    spec = np.abs(np.fft.rfft(learner.best_input))
+    above = ~learner.in_band
+    above[0] = False
+    assert np.max(spec[above]) < 1e-10 * np.max(spec[learner.in_band])  # still band-limited
+
+
+def test_per_bin_first_trial_stays_in_contact_as_predicted():
+    exc = design_excitation(duration=COPY_S, seed=3)
+    plant = SyntheticPlant(zeta=0.005, noise_rms=0.02e-9, seed=5)
+    response, choice = probe_and_choose(plant, exc)
+    per_bin = choice.alpha_spectrum
+    # the probe's measured inverse on the bins it measured, scaled to keep contact
+    g = response.response[response.valid]
+    scale = np.abs(per_bin[response.valid] * g)
+    assert np.allclose(scale, scale[0], rtol=1e-9) and 0.0 < scale[0] <= 1.0
+    learner = MiicLearner.from_excitation(exc, alpha=per_bin, dc_input=choice.dc_input,
+                                          ao_limits=AO, prior=response)
+    z = plant.measure(learner.first_input())[exc.copy_length:]
+    assert z.min() > 0.5e-9
+    assert z.min() == pytest.approx(choice.predicted_min_deflection, abs=1.5e-9)
+    # the first output is already close to z_d on every bin, not 2 zeta of it off resonance
+    first = learner.update(plant.measure(learner.first_input()))
+    assert first.metrics.in_band < 0.5
+
+
+def test_not_worse_than_the_seed_eq1_baseline_at_any_trial():
+    exc = design_excitation(duration=COPY_S, seed=3, cutoff_hz=7400.0)
+    runs = {}
+    for method in ("adaptive", "seed"):
+        plant = SyntheticPlant(zeta=0.01, noise_rms=0.02e-9, seed=5)
+        kw = {"method": method, "target_error": 0.0, "floor_factor": 0.0,
+              "growth_tolerance": np.inf}
+        if method == "seed":  # the seed's scalar first trial and plain Eq. 1 / Eq. 2 mask
+            response, choice = probe_and_choose(plant, exc)
+            learner = MiicLearner.from_excitation(exc, alpha=choice.alpha,
+                                                  dc_input=choice.dc_input, ao_limits=AO,
+                                                  max_iterations=5, **kw)
+            u = learner.first_input()
+            while True:
+                step = learner.update(plant.measure(u))
+                if step.done:
+                    break
+                u = step.next_input
+        else:
+            learner, _, _ = learn_like_the_plan(plant, exc, 7400.0, max_iterations=5, **kw)
+        runs[method] = [s.metrics.in_band for s in learner.history]
+    assert len(runs["adaptive"]) == len(runs["seed"]) == 6
+    assert all(a <= 1.2 * b for a, b in zip(runs["adaptive"], runs["seed"], strict=True))
+    assert runs["adaptive"][3] < 0.01 < runs["seed"][3]
+
+
+def test_noise_floor_formula_on_hand_made_spectra():
+    band = np.array([False, True, True, True, False])
+    zd = np.array([10.0, 2.0, 2.0, 2.0, 5.0], dtype=complex)
+    noise = np.array([9.0, 0.02, 0.02, 0.02, 9.0])
+    # sqrt(2) x (noise of the mean / desired), DC and out-of-band bins ignored
+    assert miic_module.noise_floor(noise, zd, band) == pytest.approx(math.sqrt(2) * 0.01)
+    assert math.isnan(miic_module.noise_floor(noise, np.zeros(5, complex), band))
+
+
+def test_stops_at_the_noise_floor_when_it_is_above_the_target(excitation):
+    # 0.1 nm rms white sensor noise over 25 kHz against 2 nm rms over 4.5 kHz, mean of the 2
+    # steady copies: per-bin NSR 0.1 sqrt(4.5 / 25) / 2 / sqrt(2); floor sqrt(2) x that = 2.1 %
+    plant = SyntheticPlant(noise_rms=0.1e-9, seed=6)
+    learner, _, _ = learn_like_the_plan(plant, excitation, CUTOFF, max_iterations=10,
+                                        target_error=0.01)
+    expected = math.sqrt(2) * 0.1 * math.sqrt(4.5 / 25.0) / 2.0 / math.sqrt(2)
+    last = learner.history[-1]
+    assert last.noise_floor == pytest.approx(expected, rel=0.1)
+    assert last.verdict is miic_module.Verdict.NOISE_FLOOR
+    assert last.metrics.in_band <= 1.2 * last.noise_floor
+    assert len(learner.history) <= 5  # stopped there, not iterated past it
+    np.testing.assert_array_equal(learner.best_input, last.next_input)
+
+
+def test_per_bin_diagnostics_of_a_trial():
+    zd, g = _linear_setup()
+    learner = MiicLearner(zd, sample_rate=FS, cutoff_hz=CUTOFF, alpha=0.5 / 50e-9,
+                          ao_limits=AO, dc_input=0.2)
+    u0 = learner.first_input()
+    zd_spec = np.fft.rfft(zd)
+    bad = np.arange(300, 360)  # 1.5-1.8 kHz
+    rng = np.random.default_rng(4)
+    disturbance = np.zeros((3, zd_spec.size), dtype=complex)
+    disturbance[:, bad] = np.abs(zd_spec[bad]) * np.exp(2j * np.pi * rng.uniform(size=(3, 60)))
+    step = learner.update(_fft_plant(u0, 3, g, disturbance))
+    inner = bad[5:-5]
+    assert step.held[inner].all() and not step.held[~learner.in_band].any()
+    assert (step.source[inner] == miic_module.UpdateSource.HELD).all()
+    # the first trial's per-bin gain error: |0.5 g / g(0) - 1| off the disturbed bins
+    f = learner.frequencies
+    clean = learner.in_band & (f < 1000.0)
+    expected = np.abs(0.5 * g[clean] / 50e-9 - 1.0)
+    np.testing.assert_allclose(step.gain_error[clean], expected, rtol=1e-6)
+    rows = miic_module.bin_diagnostics(step, f, learner.in_band, [0.0, 1000.0, 1500.0, 1800.0,
+                                                                  4500.1])
+    by_band = {(r["f_lo"], r["f_hi"]): r for r in rows}
+    assert by_band[(0.0, 1000.0)]["held"] == 0.0
+    assert by_band[(1500.0, 1800.0)]["held"] > 0.8
+    assert by_band[(1500.0, 1800.0)]["nsr"] > nsr_threshold()

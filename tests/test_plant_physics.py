@@ -16,7 +16,14 @@ INVOLS = 85e-9
 
 @pytest.fixture(scope="module")
 def config():
-    return fs.load_config()
+    """The seed's idealisation (quasi-static, paraboloid, no adhesion, no AI filter): the
+    physics these tests check; the realistic default is checked in test_twin_physics.py."""
+    from pathlib import Path
+
+    from spmdaq.measure_config import load_measure_config
+
+    path = Path(fs.__file__).parent / "configs" / "seed_ideal.toml"
+    return fs.config.parse_config(load_measure_config(path)[1])
 
 
 def seed_creep(config, t):
@@ -54,8 +61,16 @@ def test_resonance_from_white_noise_on_sapphire(config):
     band = (f > 1000) & (f < 7000)
     f_peak = f[band][np.argmax(mag[band])]
     assert abs(f_peak / config["piezo.resonance_hz"] - 1) < 0.02
-    # Static gain of the small-signal transfer is in nm of deflection per volt.
-    assert 0.5 * 50 / 85 < np.median(mag[(f > 20) & (f < 300)]) < 1.1 * 50 / 85
+    # Static gain of the small-signal transfer (V of deflection per V of drive on sapphire):
+    # 50 nm/V / 85 nm/V times the Prandtl-Ishlinskii linear weight w0, since a ~1 nm signal
+    # never moves a play operator (radii >= 55 nm); 0.784 x 50/85 = 0.461 at the defaults
+    from firmware_sim.plant.params import play_operators
+
+    w0 = play_operators(config["piezo.hysteresis_operators"],
+                        config["piezo.gain_nm_per_volt"] * 1e-9 * config["daq.ao_range"],
+                        config["piezo.hysteresis_width"])[2]
+    static = w0 * config["piezo.gain_nm_per_volt"] / config["cantilever.invols_nm_per_volt"]
+    assert np.median(mag[(f > 20) & (f < 300)]) == pytest.approx(static, rel=0.03)
 
 
 @pytest.mark.parametrize("width", [0.10, 0.15])

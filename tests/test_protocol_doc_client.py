@@ -201,14 +201,14 @@ def codes_bytes(codes) -> bytes:
     return np.asarray(codes, dtype="<i2").tobytes()
 
 
-def volts(code, v_min: float = -10.0, v_max: float = 10.0):
-    """5.1: volts = (v_min + v_max)/2 + code * (v_max - v_min) / 65536."""
-    return (v_min + v_max) / 2 + np.asarray(code, dtype=float) * (v_max - v_min) / 65536
+def volts(code, v_min: float = -10.0, v_max: float = 10.0, bits: int = 16):
+    """5.1: volts = (v_min + v_max)/2 + code * (v_max - v_min) / 2^bits (bits: IDENTIFY)."""
+    return (v_min + v_max) / 2 + np.asarray(code, dtype=float) * (v_max - v_min) / 2**bits
 
 
-def codes_of(v, v_min: float = -10.0, v_max: float = 10.0) -> np.ndarray:
-    c = np.round((np.asarray(v, dtype=float) - (v_min + v_max) / 2) * 65536 / (v_max - v_min))
-    return np.clip(c, -32768, 32767).astype(np.int16)
+def codes_of(v, v_min: float = -10.0, v_max: float = 10.0, bits: int = 16) -> np.ndarray:
+    c = np.round((np.asarray(v, dtype=float) - (v_min + v_max) / 2) * 2**bits / (v_max - v_min))
+    return np.clip(c, -(2 ** (bits - 1)), 2 ** (bits - 1) - 1).astype(np.int16)
 
 
 # --- links and session -----------------------------------------------------------------------
@@ -528,7 +528,7 @@ def test_document_examples_follow_the_prose():
         assert cobs_decode(blocks[name + ".wire"][:-1]) == content
         parse_content(content)
     info = parse_identify(parse_content(frames["identify_reply"]).payload)
-    assert [c["name"] for c in info["channels"]] == ["piezo", "deflection"]
+    assert [c["name"] for c in info["channels"]] == ["piezo", "deflection", "zsensor"]
     err = parse_error(parse_content(frames["error"]))
     assert (err.code, err.request_type, err.detail) == (BAD_STATE, START, DONE)
     wf = np.frombuffer(parse_content(frames["load_waveform"]).payload[8:], "<i2")
@@ -539,7 +539,25 @@ def test_document_examples_follow_the_prose():
 def test_document_identify_example_numbers_ai_channels_from_0():
     content = doc_hex_blocks()["identify_reply.frame"]
     chans = parse_identify(parse_content(content).payload)["channels"]
-    assert [(c["name"], c["id"]) for c in chans] == [("piezo", 0), ("deflection", 0)]
+    assert [(c["name"], c["id"]) for c in chans] == [("piezo", 0), ("deflection", 0),
+                                                      ("zsensor", 1)]
+
+
+def test_document_identify_example_is_what_the_default_target_returns(sess):
+    """10: the IDENTIFY_REPLY example is the default target's reply, but for the stage's
+    ephemeral port; can_endpoint has the one form of 7.2 (socketcand://HOST:PORT/CHANNEL)."""
+    doc = parse_identify(parse_content(doc_hex_blocks()["identify_reply.frame"]).payload)
+    live = sess.identify()
+    assert re.fullmatch(r"socketcand://127\.0\.0\.1:\d+/can0", live["can_endpoint"])
+    port = r"(?<=:)\d+(?=/)"
+    assert re.sub(port, "PORT", live["can_endpoint"]) == re.sub(port, "PORT", doc["can_endpoint"])
+    live.pop("can_endpoint"), doc.pop("can_endpoint")
+    assert live == doc
+    # the lowest rate is one the 20 MHz clock produces (7.3): CONFIGURE returns it unchanged
+    lo, hi = doc["sample_rate_min_hz"], doc["sample_rate_max_hz"]
+    assert (20e6 / lo).is_integer() and (20e6 / hi).is_integer()
+    assert sess.configure(lo, 500, 0b1)[0] == lo and sess.configure(hi, 500, 0b1)[0] == hi
+    sess.configure(50e3, 500, 0b1)
 
 
 # --- 1. handshake, identify, configure, limits ----------------------------------------------
@@ -776,6 +794,18 @@ def test_request_errors(sess):
         assert err.code == OUT_OF_ORDER_SEQ and err.detail == expected
         assert f.seq == err.request_seq == bad & 0xFFFF and err.request_type == IDENTIFY
     still_serving(s)
+    # the seq is checked before type, payload size and fields (4): with a wrong seq an
+    # unknown type, a payload of the wrong size or a bad enumerated field is answered
+    # OUT_OF_ORDER_SEQ (detail = expected seq) and consumes nothing
+    expected = s.seq
+    for mtype, payload in ((0x10, b""), (0x81, b""), (RESET, b"\x00" * 7),
+                           (ARM, struct.pack("<BBBBI", 7, 0, 0, 0, 10))):
+        s.send(mtype, payload, seq=(expected + 3) & 0xFFFF)
+        f = s.reply()
+        err = parse_error(f)
+        assert (err.code, err.detail, err.request_type, f.seq) == (
+            OUT_OF_ORDER_SEQ, expected, mtype, (expected + 3) & 0xFFFF), err
+    still_serving(s)
     # enumerated field out of range
     s.error(ARM, struct.pack("<BBBBI", 7, 0, 0, 0, 10), OUT_OF_RANGE)
     # BAD_STATE, detail = state
@@ -852,6 +882,18 @@ def test_version_handshake_rules(link):
         f = s.reply()
         err = parse_error(f)
         assert (err.code, err.detail, err.request_type, f.seq) == (VERSION_MISMATCH, 0, req, 40)
+    # before HELLO every other frame gets VERSION_MISMATCH, whatever its type or size (3)
+    for req, payload in ((0x10, b""), (0x81, b"\x00"), (IDENTIFY, b"\x00"), (RESET, b"")):
+        s.send(req, payload)
+        f = s.reply()
+        err = parse_error(f)
+        assert (err.code, err.detail, err.request_type, f.seq) == (VERSION_MISMATCH, 0, req, 40)
+    # a HELLO of the wrong size is BAD_LENGTH and negotiates nothing
+    s.send(HELLO, b"\x01\x01\x01", seq=41)
+    err = parse_error(s.reply())
+    assert (err.code, err.request_type, err.request_seq) == (BAD_LENGTH, HELLO, 41)
+    s.send(IDENTIFY, seq=42)
+    assert parse_error(s.reply()).code == VERSION_MISMATCH
     # versions that do not overlap, and min > max: detail = target_min | target_max << 8
     for lo, hi in ((2, 9), (1, 0)):
         s.send(HELLO, bytes([lo, hi]), seq=77)
@@ -1043,8 +1085,13 @@ def test_continuous_streaming_with_credit(sess):
         write(min(CHUNK_MAX_CODES, total_ao - written))
         take_async()
         if granted - (counter - c0) < 4000:
-            s.ok(CREDIT, struct.pack("<I", 2000))
+            credit, _ = struct.unpack("<II", s.ok(CREDIT, struct.pack("<I", 2000)))
             granted += 2000
+            take_async()  # the DATA this grant allowed went out before the reply (7.13)
+            # credit = all granted - all pushed when the reply was made; a block the run
+            # thread pushed between that and sending the reply may also precede it
+            left = granted - (counter - c0)
+            assert left <= credit <= left + 2 * block, (credit, left)
         take_async()
     while counter - c0 < 4 * block:  # a loaded machine may not have run much yet
         s.async_frames.append(s.next_frame(TIMEOUT))
@@ -1099,6 +1146,80 @@ def test_stream_fifo_busy(sess):
     assert sess.ok(STOP)[0] == IDLE  # ARMED without a waveform -> IDLE
     st = sess.status()
     assert (st["state"], st["sample_counter"]) == (IDLE, 0)
+
+
+# --- converter resolution (5.1) -------------------------------------------------------------
+
+
+def test_a_12_bit_target_follows_the_code_rule_with_its_bits(sess, tmp_path):
+    """5.1: with `bits` = 12 in IDENTIFY a code is 20/4096 V on +/-10 V: a 0.5 V drive
+    (code 102) moves the z sensor as far as on the 16-bit target (code 1638)."""
+    cfg = tmp_path / "bits12.toml"
+    cfg.write_text("[daq]\nbits = 12\n")
+    drive = np.concatenate([np.linspace(0, 0.5, 200), np.full(3800, 0.5)])
+
+    def z_volts(s: Session, bits: int) -> float:
+        info = s.identify()
+        assert {c["bits"] for c in info["channels"]} == {bits}
+        codes = codes_of(drive, bits=bits)
+        assert codes[-1] == (102 if bits == 12 else 1638)
+        ai = finite_run(s, codes, len(codes), seed=3, block=1000, mask=0b11)
+        zs = ai[1::2][-500:]
+        assert zs.min() >= -(2 ** (bits - 1)) and zs.max() < 2 ** (bits - 1)
+        return float(np.mean(volts(zs, bits=bits)))
+
+    z16 = z_volts(sess, 16)
+    proc, url = start_target("--tcp", "127.0.0.1:0", "--clock", "freerun", "--config", str(cfg))
+    try:
+        host, port = re.fullmatch(r"tcp://([\d.]+):(\d+)", url).groups()
+        s12 = Session(TcpLink(host, int(port)))
+        s12.hello()
+        z12 = z_volts(s12, 12)
+        s12.link.close()
+    finally:
+        stop_target(proc)
+    assert z16 > 0.15  # 0.5 V x 50 nm/V / (100 nm/V) less the hysteresis: ~0.196 V
+    assert abs(z12 - z16) < 20 / 4096  # one 12-bit code
+
+
+# --- exposure (2) -----------------------------------------------------------------------------
+
+
+def test_any_loopback_address_needs_no_token_and_a_token_is_a_first_line():
+    """2: all of 127.0.0.0/8 is loopback (no token line); with a token every client sends
+    `SPMDAQ-TOKEN <token>` first, and a client with a wrong one is closed without a reply."""
+    proc, url = start_target("--tcp", "127.0.0.2:0", "--clock", "freerun")
+    try:
+        host, port = re.fullmatch(r"tcp://([\d.]+):(\d+)", url).groups()
+        assert host == "127.0.0.2"
+        s = Session(TcpLink(host, int(port)))
+        s.hello(seq=5)
+        still_serving(s)
+        s.link.close()
+    finally:
+        stop_target(proc)
+    proc, url = start_target("--tcp", "127.0.0.1:0", "--token", "t0ken", "--clock", "freerun")
+    try:
+        port = int(url.rsplit(":", 1)[1])
+        bare = socket.create_connection(("127.0.0.1", port), timeout=15.0)
+        bare.sendall(b"SPMDAQ-TOKEN wrong\n" + wire(frame_content(HELLO, 1, bytes([1, 1]))))
+        got = b""
+        try:  # a wrong token: closed, nothing answered
+            while chunk := bare.recv(4096):
+                got += chunk
+        except TimeoutError:
+            pytest.fail("a client with a wrong token was not closed")
+        finally:
+            bare.close()
+        assert got == b""
+        link = TcpLink("127.0.0.1", port)
+        link.send(b"SPMDAQ-TOKEN t0ken\n")
+        s = Session(link)
+        s.hello(seq=6)
+        still_serving(s)
+        link.close()
+    finally:
+        stop_target(proc)
 
 
 # --- serial pseudo-terminal ------------------------------------------------------------------

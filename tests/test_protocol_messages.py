@@ -282,23 +282,24 @@ def test_waveform_chunks_and_crc() -> None:
 _WAVE = [0, 164, 328, 492, 328, 164, 0, -164]
 _AI = [-3, 5, 2, 57, 212, 371, 390, 244]
 
-IDENTIFY_REPLY = IdentifyReply(
+IDENTIFY_REPLY = IdentifyReply(  # what `spmdaq emulate --tcp` returns (its stage port varies)
     protocol_version=1,
-    sample_rate_min_hz=1000.0,
-    sample_rate_max_hz=100000.0,
-    latency_samples=3,
-    max_waveform_samples=1_048_576,
-    max_capture_samples=1_048_576,
-    ao_fifo_samples=65536,
-    ai_buffer_samples=65536,
-    n_trigger_lines=2,
+    sample_rate_min_hz=10000.0,
+    sample_rate_max_hz=200000.0,
+    latency_samples=2,
+    max_waveform_samples=4_194_304,
+    max_capture_samples=4_194_304,
+    ao_fifo_samples=262_144,
+    ai_buffer_samples=262_144,
+    n_trigger_lines=1,
     model="spmdaq-sim",
     serial="SIM-0001",
     firmware_version="0.1.0",
-    can_endpoint="virtual:spmdaq0:0x21",
+    can_endpoint="socketcand://127.0.0.1:29536/can0",
     channels=(
         ChannelInfo(0, ChannelDirection.AO, 16, "piezo", ((-10.0, 10.0),)),
         ChannelInfo(0, ChannelDirection.AI, 16, "deflection", ((-10.0, 10.0),)),
+        ChannelInfo(1, ChannelDirection.AI, 16, "zsensor", ((-10.0, 10.0),)),
     ),
 )
 

@@ -28,17 +28,21 @@ def check_result(out: dict) -> None:
     assert out["moduli"]["relaxed"] == pytest.approx(1 / j0, rel=0.03)
 
 
-@pytest.mark.parametrize(("die_at", "redone"), [(6_500_000, "approach_sapphire_2"),
+# sample counters of the default run with MIIC held to 2 trials (max_iterations = 1, below; it
+# converges in 2 on the ideal plant, stops at its noise floor in 3 on the realistic one): the
+# PDMS capture starts at 4.36e6, the sapphire capture at 5.32e6 (it ends near 6.2e6)
+@pytest.mark.parametrize(("die_at", "redone"), [(5_600_000, "approach_sapphire_2"),
                                                 (4_000_000, "approach_pdms_2")])
 def test_resume_after_the_target_died(tmp_path, die_at, redone):
     cfg = tmp_path / "faults.toml"
-    cfg.write_text(f"[faults]\ndie_at_sample = {die_at}\n")
+    cfg.write_text(f"[faults]\ndie_at_sample = {die_at}\n[miic]\nmax_iterations = 1\n")
     rec = tmp_path / "run.h5"
     first = measure("--config", str(cfg), "--out", str(rec))
     assert first.returncode == 1, first.stderr[-2000:]
     before = open_record(rec)
     assert not before.complete
     done_before = before.steps
+    cal = dict(before["calibration"].attrs)
     arrays_before = {g: before[g] for g in before.groups() if g.startswith("miic/iteration")}
 
     second = measure("--resume", str(rec), "--json", str(tmp_path / "out.json"))
@@ -51,6 +55,10 @@ def test_resume_after_the_target_died(tmp_path, die_at, redone):
         np.testing.assert_array_equal(after[group]["drive"], data["drive"])
     out = json.loads((tmp_path / "out.json").read_text())
     check_result(out)
+    # the thermal fit's resonance and Q travel through the resume (issue 10)
+    assert out["calibration"]["resonance_hz"] == pytest.approx(float(cal["resonance_hz"]))
+    assert out["calibration"]["quality_factor"] == pytest.approx(float(cal["quality_factor"]))
+    assert out["calibration"]["resonance_hz"] == pytest.approx(10e3, rel=0.03)
 
 
 def test_resume_refuses_a_complete_record(tmp_path):

@@ -25,8 +25,6 @@ from spmdaq.protocol import MAX_ENCODED, Identify, IdentifyReply, MsgType, Stop,
 from tests.conftest import emulate
 from tests.test_fuzz import (
     ACCEPTED,
-    KNOWN_CONFIGURE_BUG,
-    KNOWN_HOLD_BUG,
     REQUEST_TYPES,
     Model,
     RawTarget,
@@ -173,7 +171,7 @@ def test_soak_random_and_mutated_frames():
     sequences = ops_run = 0
     t0 = time.monotonic()
     with emulate("--tcp", "127.0.0.1:0", "--clock", "freerun") as (url, proc):
-        target = RawTarget(url, proc)
+        target = RawTarget(url, proc, seed=20081001)  # HELLO seqs drawn from it
         try:
             target.hello()
             _restore(target)
@@ -216,9 +214,7 @@ def test_soak_random_and_mutated_frames():
     print(f"\nframe soak: {total} frames sent ({sent['mutated']} mutated, {sent['random']} "
           f"random blobs) + {ops_run} random requests in {sequences} sequences, "
           f"{elapsed:.1f} s; target crashes 0; accepted limit or hold violations "
-          f"{len(violations)}; accepted {ACCEPTED}; reset hold outside later limits "
-          f"{KNOWN_HOLD_BUG['hits']}x; CONFIGURE answered INTERNAL "
-          f"{KNOWN_CONFIGURE_BUG['hits']}x")
+          f"{len(violations)}; accepted {ACCEPTED}")
     print("errors received by code:", dict(sorted(target.errors.items())))
     assert total >= SOAK_FRAMES
     assert not violations, violations[:10]

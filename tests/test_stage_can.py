@@ -34,6 +34,7 @@ from spmdaq.stage import (
 
 REPO = Path(__file__).resolve().parents[1]
 NODE = 0x10
+FAKE_INVOLS = 100e-9  # m/V: the fake stage's tip stops setpoint x this above the surface
 CMD, REPLY = 0x600 + NODE, 0x580 + NODE
 
 
@@ -84,7 +85,7 @@ class FakeStage:
         self._motion("approach", setpoint, max_travel, duration=travel / self.z_speed)
         with self._lock:
             if self.z + max_travel >= surface:
-                self.z, self.in_contact = surface + setpoint, True
+                self.z, self.in_contact = surface + setpoint * FAKE_INVOLS, True
             else:
                 self.z += max_travel
             return self.in_contact
@@ -306,8 +307,8 @@ def test_commands_reach_the_backend_in_si_units(stage, fake):
     assert (st.site, st.in_contact, st.busy, st.fault) == ("pdms", False, False, 0)
     assert st.stage_z == pytest.approx(-20e-6, abs=1e-9)
     stage.move_to("sapphire", timeout=2.0)
-    assert stage.approach(5e-9, 3e-6, timeout=2.0) is False  # 3 um is not enough from -20 um
-    assert stage.approach(5e-9, 25e-6, timeout=2.0) is True
+    assert stage.approach(0.05, 3e-6, timeout=2.0) is False  # 3 um is not enough from -20 um
+    assert stage.approach(0.05, 25e-6, timeout=2.0) is True
     st = stage.status()
     assert (st.site, st.in_contact) == ("sapphire", True)
     assert st.stage_z == pytest.approx(-0.5e-6 + 5e-9, abs=1e-9)
@@ -315,12 +316,12 @@ def test_commands_reach_the_backend_in_si_units(stage, fake):
     assert stage.status().stage_z == pytest.approx(-2e-6 + 5e-9, abs=1e-9)
     assert [c[0] for c in fake.calls] == ["move_to_site", "approach", "approach", "retract"]
     assert fake.calls[0] == ("move_to_site", "sapphire")
-    assert fake.calls[1][1:] == pytest.approx((5e-9, 3e-6), rel=1e-12)  # pm, 100 nm counts
-    assert fake.calls[2][1:] == pytest.approx((5e-9, 25e-6), rel=1e-12)
+    assert fake.calls[1][1:] == pytest.approx((0.05, 3e-6), rel=1e-12)  # uV, 100 nm counts
+    assert fake.calls[2][1:] == pytest.approx((0.05, 25e-6), rel=1e-12)
     assert fake.calls[3][1] == pytest.approx(1.5e-6, rel=1e-12)  # nm
     for bad in (lambda: stage.move_to("granite"), lambda: stage.retract(0.0),
                 lambda: stage.retract(-1e-6), lambda: stage.approach(0.0, 1e-6),
-                lambda: stage.approach(5e-9, 10e-3)):
+                lambda: stage.approach(0.4e-6, 1e-6), lambda: stage.approach(0.05, 10e-3)):
         with pytest.raises(StageArgumentError):
             bad()
     assert len(fake.calls) == 4
@@ -392,7 +393,7 @@ def test_backend_errors_become_latched_faults(stage, fake):
     stage.clear_fault()
     fake.fail_next = StageBackendError(0x22, "encoder lost")
     with pytest.raises(StageFault) as exc:
-        stage.approach(5e-9, 1e-6, timeout=2.0)
+        stage.approach(0.05, 1e-6, timeout=2.0)
     assert exc.value.code == 0x22
     stage.clear_fault()
     fake.fail_next = StageBackendError(0x04, "engine taken by a run")  # a refusal: no latch
@@ -413,7 +414,7 @@ def test_backend_errors_become_latched_faults(stage, fake):
 
 
 def test_moving_sites_in_contact_is_refused(stage, fake):
-    assert stage.approach(5e-9, 25e-6, timeout=2.0)
+    assert stage.approach(0.05, 25e-6, timeout=2.0)
     with pytest.raises(StageFault) as exc:
         stage.move_to("sapphire", timeout=1.0)
     assert exc.value.code == 0x05 and not exc.value.latched
@@ -583,7 +584,7 @@ class EngineStage:
 
     def approach(self, setpoint: float, max_travel: float) -> bool:
         target = self.engine.plant.stage_z + max_travel
-        self.engine.move_stage_z(target, stop_deflection=setpoint)
+        self.engine.move_stage_z(target, stop_volts=setpoint)
         # PlantOutput.stage_stop also marks arriving at the target; stopping short is the setpoint
         return self.engine.plant.stage_z < target
 
@@ -610,7 +611,7 @@ def test_stage_moves_the_engine_plant():
         assert plant.site == "sapphire"
         assert engine.sample_counter - samples == round(
             config["stage.move_time"] * config["daq.sample_rate"])
-        assert stage.approach(5e-9, 25e-6, timeout=10.0) is True
+        assert stage.approach(0.06, 25e-6, timeout=10.0) is True  # 0.06 V: 5 nm at 85 nm/V
         assert plant.in_contact
         touch = -config["samples.sapphire.surface_height"]  # stage z where the tip touches
         assert plant.stage_z == pytest.approx(touch, abs=20e-9)  # sapphire barely yields
@@ -625,9 +626,9 @@ def test_stage_moves_the_engine_plant():
         stage.move_to("pdms", timeout=10.0)
         assert plant.site == "pdms"
         z = plant.stage_z
-        assert stage.approach(5e-9, 1e-6, timeout=10.0) is False  # pdms is >1 um away
+        assert stage.approach(0.06, 1e-6, timeout=10.0) is False  # pdms is >1 um away
         assert plant.stage_z == pytest.approx(z + 1e-6, abs=1e-9) and not plant.in_contact
-        assert stage.approach(5e-9, 10e-6, timeout=10.0) is True
+        assert stage.approach(0.06, 10e-6, timeout=10.0) is True
         assert plant.in_contact
         assert plant.stage_z > -config["samples.pdms.surface_height"]
         st = stage.status()

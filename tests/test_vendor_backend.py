@@ -165,7 +165,7 @@ def test_installed_out_of_tree_is_found_by_scheme_and_acquires(acme_site, tmp_pa
 
 def test_unregistered_scheme_is_a_clear_value_error():
     with pytest.raises(ValueError, match=r"no spmdaq backend for 'nosuch://'; registered: "
-                       r"\[.*'emu', 'serial', 'tcp'.*\]"):
+                       r"\[.*'emu', .*'serial', 'tcp'.*\]"):
         spmdaq.open("nosuch://somewhere")
     with pytest.raises(ValueError, match="expected scheme://"):
         spmdaq.open("ACME-42")

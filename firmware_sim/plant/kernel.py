@@ -26,7 +26,14 @@ from firmware_sim.plant import params as P
 S_CREEP, S_FREE_D, S_FREE_V, S_CONTACT, S_FORCE, S_INDENT = 0, 1, 2, 3, 4, 5
 S_DRIFT, S_STAGE_Z, S_DELAY_IDX, S_DEFLECTION, S_Z_PIEZO = 6, 7, 8, 9, 10
 S_FORCE_PREV = 11  # force one sample before S_FORCE
-N_STATE = 12
+# oscillator dynamics: tip absolute position x (m, up), velocity, and the BDF2 history
+S_TIP_X, S_TIP_V, S_TIP_XM, S_TIP_VM = 12, 13, 14, 15
+S_ST_PREV, S_ZD_PREV, S_Z_PREV, S_OSC_INIT = 16, 17, 18, 19  # last sample: stage + site
+# height (m), piezo velocity (m/s) and position (m)
+S_CONTACT_A = 20  # sphere: contact radius (m), the Newton start
+S_FU0, S_FU1, S_FILT_INIT = 21, 22, 23  # anti-alias filter: last inputs (deflection, z sensor)
+S_CONTACT_A_PREV = 24  # sphere: contact radius one solve before S_CONTACT_A (m), predictor
+N_STATE = 25
 
 # Indices into the block flag vector returned by the kernel.
 F_AO_CLIPPED, F_AI_CLIPPED, F_STAGE_STOP, F_CONTACT_SAMPLES = 0, 1, 2, 3
@@ -72,6 +79,137 @@ def _solve_indentation(s: float, k: float, c1: float, jeff: float, c: float,
             return u_new * u_new
         u = u_new
     return u * u
+
+
+@njit(cache=True)
+def _sphere_g(a: float, r: float) -> tuple[float, float, float]:
+    """Sneddon sphere at contact radius a (m), tip radius r: (h, G, dh/da) with
+    h = (a/2) ln((r+a)/(r-a)) and G = ((a^2 + r^2) ln((r+a)/(r-a)) - 2 a r) / 2 (m^2), so that
+    the elastic force is P = E/(1-nu^2) G. G by its series for a < r/10 (no cancellation)."""
+    x = a / r
+    ln = math.log1p(2.0 * a / (r - a))
+    h = 0.5 * a * ln
+    if x < 0.1:
+        x2 = x * x
+        term = x * x2
+        g = 0.0
+        for m in range(1, 12):
+            g += term * (1.0 / (2 * m + 1) + 1.0 / (2 * m - 1))
+            term *= x2
+        g *= r * r
+    else:
+        g = 0.5 * ((a * a + r * r) * ln - 2.0 * a * r)
+    dh = 0.5 * ln + a * r / (r * r - a * a)
+    return h, g, dh
+
+
+@njit(cache=True)
+def _solve_sphere(s: float, k: float, c1: float, jeff: float, c: float, r: float,
+                  a_guess: float) -> tuple[float, float]:
+    """Sphere: (h, a) with G(a) = C1 (Jeff k (s - h(a)) + c), 0 < a < r; safeguarded Newton
+    in the contact radius a (the residual is increasing in a; bisection keeps the bracket)."""
+    b = c1 * (jeff * k * s + c)
+    if b <= 0.0:
+        return 0.0, 0.0
+    aa = c1 * jeff * k
+    lo, hi = 0.0, r
+    a = a_guess if 0.0 < a_guess < r else min(0.5 * r, math.sqrt(r * max(s, 0.0)) + 1e-3 * r)
+    for _ in range(2 * NEWTON_MAX_ITER):
+        h, g, dh = _sphere_g(a, r)
+        f = g + aa * h - b
+        if f > 0.0:
+            hi = a
+        else:
+            lo = a
+        a_new = a - f / (dh * (2.0 * a + aa))
+        if f == 0.0 or abs(a_new - a) <= 1e-7 * a:
+            # quadratic convergence: a_new is exact to ~1e-14 relative; h at a_new to first
+            # order (the neglected term is O((a_new - a)^2), ~1e-14 h), no new logarithm
+            if lo <= a_new <= hi:
+                return h + dh * (a_new - a), a_new
+            return h, a
+        if not (lo < a_new < hi):
+            a_new = 0.5 * (lo + hi)
+        a = a_new
+    h, _, _ = _sphere_g(a, r)
+    return h, a
+
+
+@njit(cache=True)
+def _indent(s, k, shape, c1, r, jeff, c, state):
+    """Indentation (m) solving the contact law of `shape` with P = k (s - h), or -1.0 when no
+    positive force solves it."""
+    if s <= 0.0:
+        return -1.0
+    if shape == 0:
+        if s * math.sqrt(s) > c1 * c:
+            return _solve_indentation(s, k, c1, jeff, c, state[S_INDENT])
+        return -1.0
+    if shape == 2:
+        if s * s > c1 * c:
+            aa = c1 * jeff * k
+            b = c1 * (jeff * k * s + c)
+            if b <= 0.0:
+                return 0.0
+            return 2.0 * b / (aa + math.sqrt(aa * aa + 4.0 * b))
+        return -1.0
+    a1, a0 = state[S_CONTACT_A], state[S_CONTACT_A_PREV]
+    guess = a1
+    if a1 > 0.0 and a0 > 0.0:  # linear predictor from the last two solves: ~1 Newton step
+        guess = 2.0 * a1 - a0
+        if not 0.0 < guess < r:
+            guess = a1
+    h, a = _solve_sphere(s, k, c1, jeff, c, r, guess)
+    if h < s:
+        state[S_CONTACT_A_PREV] = a1
+        state[S_CONTACT_A] = a
+        return h
+    state[S_CONTACT_A_PREV] = 0.0
+    return -1.0
+
+
+@njit(cache=True)
+def _contact_general(s_eff, s_eff0, k, shape, c1, r, jeff, adhesion, prony_a, prony_b, prony_c,
+                     prony_j, prony_x, state):
+    """One (sub-)step of the tip-sample contact, any tip shape, DMT adhesion.
+
+    The compressive contact force P_c = k (s_eff - h) obeys the creep-form Lee-Radok law of
+    the tip shape; the force on the tip is P_c - adhesion. Out of contact, contact begins when
+    the law has a solution with P_c > 0 for the surface without the adhesion shift (s_eff0,
+    the tip must touch); in contact it lasts while one exists with it (s_eff): pull-off at a
+    tip force of -adhesion. Returns (tip force N, indentation m, in contact); Prony states
+    follow P_c.
+    """
+    p1 = state[S_FORCE]
+    p2 = state[S_FORCE_PREV]
+    c = 0.0  # memory part of f(h) / C1
+    for i in range(prony_a.shape[0]):
+        c += prony_j[i] * (prony_a[i] * prony_x[i] - prony_b[i] * p1
+                           + prony_c[i] * (p2 - 2.0 * p1))
+    h = 0.0
+    force_c = 0.0
+    contact = False
+    if state[S_CONTACT] != 0.0 or adhesion == 0.0:
+        hh = _indent(s_eff, k, shape, c1, r, jeff, c, state)
+    else:
+        hh = _indent(s_eff0, k, shape, c1, r, jeff, c, state)
+        if hh >= 0.0:
+            hh = _indent(s_eff, k, shape, c1, r, jeff, c, state)
+    if hh >= 0.0:
+        h = hh
+        force_c = k * (s_eff - h)
+        contact = True
+    for i in range(prony_a.shape[0]):
+        xi = (prony_a[i] * prony_x[i] + prony_b[i] * (force_c - p1)
+              + prony_c[i] * (force_c - 2.0 * p1 + p2))
+        # out of contact the states decay to zero: flush them before they turn subnormal
+        # (subnormal arithmetic is ~100x slower; a state of 1e-200 N adds nothing to f(h))
+        prony_x[i] = xi if abs(xi) > 1e-200 else 0.0
+    state[S_FORCE_PREV] = p1
+    state[S_FORCE] = force_c
+    state[S_INDENT] = h
+    state[S_CONTACT] = 1.0 if contact else 0.0
+    return (force_c - adhesion if contact else 0.0), h, contact
 
 
 @njit(cache=True)
@@ -122,23 +260,336 @@ def contact_response(surface, k, c1, jeff, prony_a, prony_b, prony_c, prony_j, p
     return force, indent
 
 
+@njit(cache=True)
+def _filter_step(u0, u1, x, ch, phi, g1, g2, cvec, xs):
+    """One step of the AI anti-alias filter for channel ch (state x[ch] updated in place; xs
+    scratch of the filter order) for an input going linearly from u0 to u1; returns the
+    output at the end of the step."""
+    nf = x.shape[1]
+    for i in range(nf):
+        xs[i] = x[ch, i]
+    y = 0.0
+    for i in range(nf):
+        acc = g1[i] * u0 + g2[i] * u1
+        for j in range(nf):
+            acc += phi[i, j] * xs[j]
+        x[ch, i] = acc
+        y += cvec[i] * acc
+    return y
+
+
+@njit(cache=True)
+def _filter_hermite(n_sub, phi, g1, g2):
+    """The AI filter over one sample of n_sub sub-steps for an input that follows, between the
+    sub-step instants, the cubic Hermite segment through (z0, dz0 dt) and (z1, dz1 dt): the
+    sub-step recursion x <- Phi x + G1 u_j-1 + G2 u_j composed over the sample, so that
+    x_end = M x_start + B @ (z0, dz0 dt, z1, dz1 dt). Returns (M, B)."""
+    nf = phi.shape[0]
+    m = np.eye(nf)
+    b = np.zeros((nf, 4))
+    w_prev = np.array([1.0, 0.0, 0.0, 0.0])  # Hermite weights at th = 0
+    w = np.empty(4)
+    tmp_m = np.empty((nf, nf))
+    tmp_b = np.empty((nf, 4))
+    for j in range(n_sub):
+        th = (j + 1.0) / n_sub
+        th2 = th * th
+        th3 = th2 * th
+        w[0] = 2.0 * th3 - 3.0 * th2 + 1.0
+        w[1] = th3 - 2.0 * th2 + th
+        w[2] = 3.0 * th2 - 2.0 * th3
+        w[3] = th3 - th2
+        for i in range(nf):
+            for q in range(nf):
+                acc = 0.0
+                for e in range(nf):
+                    acc += phi[i, e] * m[e, q]
+                tmp_m[i, q] = acc
+            for q in range(4):
+                acc = g1[i] * w_prev[q] + g2[i] * w[q]
+                for e in range(nf):
+                    acc += phi[i, e] * b[e, q]
+                tmp_b[i, q] = acc
+        m[:, :] = tmp_m
+        b[:, :] = tmp_b
+        w_prev[:] = w
+    return m, b
+
+
 @njit(cache=True, nogil=True)
-def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
+def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
-               state, hyst_y, mode_x, prony_x, delay,
+               sub_a, sub_b, sub_c, filt_phi, filt_g1, filt_g2, filt_c, filt_xss,
+               state, hyst_y, mode_x, prony_x, delay, filt_x,
                stage_velocity, stage_target, stop_deflection, abort_code,
                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
     """Advance the plant over len(ao) samples.
 
-    ao: AO volts (float64[n]); noise: standard normals (float64[n, 5]: sensor, thermal x2,
-    drift, z sensor); sc: scalar parameters (see params.P_*); state, hyst_y, mode_x, prony_x, delay:
-    plant state, updated in place. The coarse stage moves at stage_velocity (m/sample,
-    signed) until it reaches stage_target (m), or, while moving up, until the measured
-    deflection reaches stop_deflection (m); the sample index of that stop goes to flags. A
-    deflection AI code with |code| > abort_code ends the block after that sample (tip crash).
-    Outputs per sample: AI codes of deflection and z sensor, piezo z (m), force (N),
-    indentation (m), true deflection (m).
+    ao: AO volts (float64[n]); noise: standard normals (float64[n, 5 + S]: sensor, thermal x2,
+    drift, z sensor, then S thermal-force draws per sample for the oscillator's S sub-steps);
+    sc: scalar parameters (see params.P_*); sub_a/b/c: Prony coefficients per sub-step;
+    filt_*: the AI anti-alias filter (params.anti_alias_filter); state, hyst_y, mode_x,
+    prony_x, delay, filt_x (2 channels x filter order): plant state, updated in place. The
+    coarse stage moves at stage_velocity (m/sample, signed) until it reaches stage_target (m),
+    or, while moving up, until the measured deflection reaches stop_deflection (m); the sample
+    index of that stop goes to flags. A deflection AI code with |code| > abort_code ends the
+    block after that sample (tip crash).
+    Outputs per sample: AI codes of deflection and z sensor, piezo z (m), tip-sample force on
+    the tip (N, adhesion included), indentation (m), true deflection (m).
     """
+    ao_lsb, ao_lo, ao_hi = sc[P.P_AO_LSB], sc[P.P_AO_CODE_MIN], sc[P.P_AO_CODE_MAX]
+    ai_lsb, ai_lo, ai_hi = sc[P.P_AI_LSB], sc[P.P_AI_CODE_MIN], sc[P.P_AI_CODE_MAX]
+    gain, w0 = sc[P.P_GAIN], sc[P.P_HYST_LINEAR]
+    creep_f, creep_decay = sc[P.P_CREEP_FRACTION], sc[P.P_CREEP_DECAY]
+    k, invols = sc[P.P_SPRING], sc[P.P_INVOLS]
+    sensor_rms, drift_step = sc[P.P_SENSOR_NOISE], sc[P.P_DRIFT_STEP]
+    height, c1, jeff = sc[P.P_SITE_HEIGHT], sc[P.P_C1], sc[P.P_JEFF]
+    zs_gain, zs_rms = sc[P.P_ZSENSOR_GAIN], sc[P.P_ZSENSOR_NOISE]
+    oscillator = sc[P.P_OSCILLATOR] != 0.0
+    tip_side = sc[P.P_ACTUATES_TIP] != 0.0
+    shape = int(sc[P.P_SHAPE])
+    tip_r, adhesion = sc[P.P_TIP_RADIUS], sc[P.P_ADHESION]
+    n_sub = int(sc[P.P_SUBSTEPS])
+    mass, damp, thermal = sc[P.P_MASS], sc[P.P_DAMPING], sc[P.P_THERMAL_FORCE]
+    jeff_sub = sc[P.P_JEFF_SUB]
+    filtered = sc[P.P_FILTER] != 0.0
+    # BDF2 with constant sub-step hs (s): v1 = alpha x1 - bx, a1 = alpha v1 - bv
+    alpha = 1.5 / sc[P.P_SUBSTEP_DT]
+    half_inv_h = 0.5 / sc[P.P_SUBSTEP_DT]
+    dt = sc[P.P_SUBSTEP_DT] * n_sub  # s, sample period
+    k_eff = mass * alpha * alpha + damp * alpha + k
+    adh_shift = adhesion / k_eff
+    adh_shift_qs = adhesion / k
+    n_delay = delay.shape[0]
+    n_hyst = hyst_r.shape[0]
+    n_modes = mode_weight.shape[0]
+    n_filt = filt_x.shape[1]
+    scratch = np.empty(n_filt)
+    moving = stage_velocity != 0.0
+    if oscillator and filtered:
+        # z channel: its input is the piezo's Hermite segment, known per sample -> the
+        # sub-step recursion composed once per block (same filter, ~30x fewer operations)
+        filt_m, filt_bz = _filter_hermite(n_sub, filt_phi, filt_g1, filt_g2)
+    else:
+        filt_m, filt_bz = np.eye(n_filt), np.zeros((n_filt, 4))
+    herm = np.empty(4)
+
+    for n in range(ao.shape[0]):
+        code, clipped = _quantize(ao[n], ao_lsb, ao_lo, ao_hi)
+        if clipped:
+            flags[F_AO_CLIPPED] += 1
+        v = code * ao_lsb
+        # Latency line: the ZOH below adds one sample, the ring the rest.
+        if n_delay > 0:
+            idx = int(state[S_DELAY_IDX])
+            v_applied = delay[idx]
+            delay[idx] = v
+            state[S_DELAY_IDX] = (idx + 1) % n_delay
+        else:
+            v_applied = v
+
+        x = gain * v_applied
+        hy = w0 * x
+        for i in range(n_hyst):
+            yi = hyst_y[i]
+            r = hyst_r[i]
+            if yi < x - r:
+                yi = x - r
+            elif yi > x + r:
+                yi = x + r
+            hyst_y[i] = yi
+            hy += hyst_w[i] * yi
+        state[S_CREEP] += creep_decay * (hy - state[S_CREEP])
+        z_in = (1.0 - creep_f) * hy + creep_f * state[S_CREEP]
+
+        z = 0.0
+        zd = 0.0
+        for m in range(n_modes):
+            p0 = mode_x[m, 0]
+            p1 = mode_x[m, 1]
+            z += mode_weight[m] * p0
+            zd += mode_weight[m] * p1
+            mode_x[m, 0] = mode_phi[m, 0, 0] * p0 + mode_phi[m, 0, 1] * p1 + mode_gamma[m, 0] * z_in
+            mode_x[m, 1] = mode_phi[m, 1, 0] * p0 + mode_phi[m, 1, 1] * p1 + mode_gamma[m, 1] * z_in
+        state[S_Z_PIEZO] = z
+
+        if moving:
+            sz = state[S_STAGE_Z] + stage_velocity
+            if (stage_velocity > 0.0 and sz >= stage_target) or (
+                    stage_velocity < 0.0 and sz <= stage_target):
+                sz = stage_target
+                moving = False
+                if flags[F_STAGE_STOP] < 0:
+                    flags[F_STAGE_STOP] = n
+            state[S_STAGE_Z] = sz
+        state[S_DRIFT] += drift_step * noise[n, 3]
+        y_d = 0.0
+        y_z = 0.0
+
+        if not oscillator:
+            s = state[S_STAGE_Z] + height + z  # surface above the undeflected tip, m
+            if adhesion == 0.0 and shape == 0:
+                force, h, contact = _contact(s, k, c1, jeff, prony_a, prony_b, prony_c,
+                                             prony_j, prony_x, state)
+            else:
+                force, h, contact = _contact_general(s + adh_shift_qs, s, k, shape, c1, tip_r,
+                                                     jeff, adhesion, prony_a, prony_b, prony_c,
+                                                     prony_j, prony_x, state)
+            if contact:
+                defl = force / k
+                state[S_FREE_D] = defl
+                state[S_FREE_V] = 0.0
+                flags[F_CONTACT_SAMPLES] += 1
+            else:
+                d0 = state[S_FREE_D]
+                v0 = state[S_FREE_V]
+                e1 = noise[n, 1]
+                e2 = noise[n, 2]
+                state[S_FREE_D] = cant_phi[0, 0] * d0 + cant_phi[0, 1] * v0 + cant_chol[0, 0] * e1
+                state[S_FREE_V] = (cant_phi[1, 0] * d0 + cant_phi[1, 1] * v0
+                                   + cant_chol[1, 0] * e1 + cant_chol[1, 1] * e2)
+                defl = d0
+            if filtered:
+                u_d = defl + state[S_DRIFT]
+                if state[S_FILT_INIT] == 0.0:
+                    state[S_FILT_INIT] = 1.0
+                    state[S_FU0], state[S_FU1] = u_d, z
+                    for i in range(n_filt):
+                        filt_x[0, i] = filt_xss[i] * u_d
+                        filt_x[1, i] = filt_xss[i] * z
+                y_d = _filter_step(state[S_FU0], u_d, filt_x, 0, filt_phi, filt_g1, filt_g2,
+                                   filt_c, scratch)
+                y_z = _filter_step(state[S_FU1], z, filt_x, 1, filt_phi, filt_g1, filt_g2,
+                                   filt_c, scratch)
+                state[S_FU0], state[S_FU1] = u_d, z
+        else:
+            # The tip is a damped point mass (absolute position x, m, up); the piezo moves the
+            # sample surface (s) or the cantilever base (b = -z). Between samples the piezo
+            # follows the cubic Hermite through its position and velocity at both ends (the
+            # modes' own states), the coarse stage a straight line.
+            st_now = state[S_STAGE_Z] + height
+            if state[S_OSC_INIT] == 0.0:
+                state[S_OSC_INIT] = 1.0
+                state[S_ST_PREV], state[S_ZD_PREV], state[S_Z_PREV] = st_now, zd, z
+                state[S_TIP_X] = state[S_TIP_XM] = -z if tip_side else 0.0
+                state[S_TIP_V] = state[S_TIP_VM] = -zd if tip_side else 0.0
+                if filtered:
+                    state[S_FILT_INIT] = 1.0
+                    state[S_FU0], state[S_FU1] = state[S_DRIFT], z
+                    for i in range(n_filt):
+                        filt_x[0, i] = filt_xss[i] * state[S_DRIFT]
+                        filt_x[1, i] = filt_xss[i] * z
+            st_prev, z_prev = state[S_ST_PREV], state[S_Z_PREV]
+            zd0_dt, zd1_dt = state[S_ZD_PREV] * dt, zd * dt
+            contact = False
+            force = 0.0
+            h = 0.0
+            x1 = state[S_TIP_X]
+            bj = 0.0
+            for j in range(n_sub):
+                th = (j + 1.0) / n_sub
+                th2 = th * th
+                th3 = th2 * th
+                zj = ((2.0 * th3 - 3.0 * th2 + 1.0) * z_prev + (th3 - 2.0 * th2 + th) * zd0_dt
+                      + (3.0 * th2 - 2.0 * th3) * z + (th3 - th2) * zd1_dt)
+                stj = st_prev + th * (st_now - st_prev)
+                if tip_side:
+                    sj = stj
+                    bj = -zj
+                else:
+                    sj = stj + zj
+                x0, xm = state[S_TIP_X], state[S_TIP_XM]
+                v0, vm = state[S_TIP_V], state[S_TIP_VM]
+                bx = (4.0 * x0 - xm) * half_inv_h
+                bv = (4.0 * v0 - vm) * half_inv_h
+                rhs = (k * bj + thermal * noise[n, 5 + j] + mass * (alpha * bx + bv)
+                       + damp * bx)
+                s_eff0 = sj - rhs / k_eff
+                f_j, h_j, c_j = _contact_general(s_eff0 + adh_shift, s_eff0, k_eff, shape, c1,
+                                                 tip_r, jeff_sub, adhesion, sub_a, sub_b, sub_c,
+                                                 prony_j, prony_x, state)
+                x1 = (rhs + f_j) / k_eff
+                v1 = alpha * x1 - bx
+                state[S_TIP_XM], state[S_TIP_X] = x0, x1
+                state[S_TIP_VM], state[S_TIP_V] = v0, v1
+                if c_j:
+                    contact = True
+                force, h = f_j, h_j
+                if filtered:
+                    # deflection channel: its input depends on the dynamics, stepped per
+                    # sub-step; its output is read at the sample instant only
+                    u_d = x1 - bj + state[S_DRIFT]
+                    u0 = state[S_FU0]
+                    for i in range(n_filt):
+                        scratch[i] = filt_x[0, i]
+                    for i in range(n_filt):
+                        acc = filt_g1[i] * u0 + filt_g2[i] * u_d
+                        for q in range(n_filt):
+                            acc += filt_phi[i, q] * scratch[q]
+                        filt_x[0, i] = acc
+                    state[S_FU0] = u_d
+            if filtered:
+                y_d = 0.0
+                for i in range(n_filt):
+                    y_d += filt_c[i] * filt_x[0, i]
+                herm[0], herm[1], herm[2], herm[3] = z_prev, zd0_dt, z, zd1_dt
+                y_z = 0.0
+                for i in range(n_filt):
+                    scratch[i] = filt_x[1, i]
+                for i in range(n_filt):
+                    acc = 0.0
+                    for q in range(n_filt):
+                        acc += filt_m[i, q] * scratch[q]
+                    for q in range(4):
+                        acc += filt_bz[i, q] * herm[q]
+                    filt_x[1, i] = acc
+                    y_z += filt_c[i] * acc
+                state[S_FU1] = z
+            state[S_ST_PREV], state[S_ZD_PREV], state[S_Z_PREV] = st_now, zd, z
+            defl = x1 - bj
+            if contact:
+                flags[F_CONTACT_SAMPLES] += 1
+        state[S_DEFLECTION] = defl
+
+        if filtered:
+            measured = y_d + sensor_rms * noise[n, 0]
+            z_read = y_z
+        else:
+            measured = defl + sensor_rms * noise[n, 0] + state[S_DRIFT]
+            z_read = z
+        ai_code, ai_clipped = _quantize(measured / invols, ai_lsb, ai_lo, ai_hi)
+        if ai_clipped:
+            flags[F_AI_CLIPPED] += 1
+        if moving and stage_velocity > 0.0 and measured >= stop_deflection:
+            moving = False
+            if flags[F_STAGE_STOP] < 0:
+                flags[F_STAGE_STOP] = n
+
+        zs_code, zs_clipped = _quantize((z_read + zs_rms * noise[n, 4]) / zs_gain, ai_lsb, ai_lo,
+                                        ai_hi)
+        if zs_clipped:
+            flags[F_AI_CLIPPED] += 1
+        out_ai[n] = ai_code
+        out_zs[n] = zs_code
+        out_z[n] = z
+        out_force[n] = force
+        out_indent[n] = h
+        out_defl[n] = defl
+        flags[F_STEPPED] = n + 1
+        if abs(ai_code) > abort_code:
+            break
+    return flags
+
+
+@njit(cache=True, nogil=True)
+def _step_ideal(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
+                cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
+                state, hyst_y, mode_x, prony_x, delay,
+                stage_velocity, stage_target, stop_deflection, abort_code,
+                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
+    """The seed's idealisation (quasi-static cantilever in contact, paraboloid, no adhesion,
+    no AI filter): the original per-sample step, kept separate so its compiled loop stays lean
+    and its results bit-identical. Arguments as `step_block`."""
     ao_lsb, ao_lo, ao_hi = sc[P.P_AO_LSB], sc[P.P_AO_CODE_MIN], sc[P.P_AO_CODE_MAX]
     ai_lsb, ai_lo, ai_hi = sc[P.P_AI_LSB], sc[P.P_AI_CODE_MIN], sc[P.P_AI_CODE_MAX]
     gain, w0 = sc[P.P_GAIN], sc[P.P_HYST_LINEAR]
@@ -241,3 +692,27 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
         if abs(ai_code) > abort_code:
             break
     return flags
+
+
+@njit(cache=True, nogil=True)
+def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
+               cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
+               sub_a, sub_b, sub_c, filt_phi, filt_g1, filt_g2, filt_c, filt_xss,
+               state, hyst_y, mode_x, prony_x, delay, filt_x,
+               stage_velocity, stage_target, stop_deflection, abort_code,
+               out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
+    """Advance the plant over len(ao) samples (arguments: `_step_general`). The idealised
+    configuration runs `_step_ideal`, every other one `_step_general`."""
+    if (sc[P.P_OSCILLATOR] == 0.0 and sc[P.P_FILTER] == 0.0 and sc[P.P_ADHESION] == 0.0
+            and sc[P.P_SHAPE] == 0.0):
+        return _step_ideal(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
+                           cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
+                           state, hyst_y, mode_x, prony_x, delay,
+                           stage_velocity, stage_target, stop_deflection, abort_code,
+                           out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags)
+    return _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
+                         cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
+                         sub_a, sub_b, sub_c, filt_phi, filt_g1, filt_g2, filt_c, filt_xss,
+                         state, hyst_y, mode_x, prony_x, delay, filt_x,
+                         stage_velocity, stage_target, stop_deflection, abort_code,
+                         out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags)

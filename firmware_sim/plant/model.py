@@ -6,15 +6,17 @@ samples are split into calls, so the engine's block size and clock never change 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from firmware_sim.config import Config
 from firmware_sim.plant import kernel as K
-from firmware_sim.plant.params import SITES, PlantParams, plant_params
+from firmware_sim.plant.params import P_SITE_HEIGHT, PlantParams, plant_params
+from firmware_sim.sites import check_site, surface_at
 
-NOISE_CHANNELS = 5  # deflection sensor, thermal (2), drift, z sensor
+NOISE_CHANNELS = 5  # sensor, thermal (2), drift, z sensor; + one per oscillator sub-step
 
 
 @dataclass
@@ -44,24 +46,36 @@ class Plant:
                                                        else seed))
         self.state = np.zeros(K.N_STATE)
         self.state[K.S_STAGE_Z] = config["stage.z_start"] if stage_z is None else stage_z
-        p = self._site_params(site)
         self.site = site
+        self.xy = (0.0, 0.0)  # m, lateral position in the site's own coordinates
+        self.material, self.surface_height = surface_at(config, site, 0.0, 0.0)
+        p = self.params
         self.hyst_y = np.zeros(p.hyst_r.shape[0])
         self.mode_x = np.zeros((p.mode_weight.shape[0], 2))
         self.delay = np.zeros(max(p.latency - 1, 0))
         self.prony_x = np.zeros(p.prony_a.shape[0])
+        self.filt_x = np.zeros((2, p.filt_c.shape[0]))  # AI anti-alias filter, two channels
         self.samples = 0  # 64-bit sample counter: samples stepped since power-up
 
     def _site_params(self, site: str) -> PlantParams:
-        if site not in SITES:
-            raise ValueError(f"unknown site {site!r}: expected one of {SITES}")
+        """Coefficients of material table `site` (any [samples.<name>] table)."""
+        check_site(self.config, site)
         if site not in self._params:
             self._params[site] = plant_params(self.config, site)
         return self._params[site]
 
     @property
     def params(self) -> PlantParams:
-        return self._site_params(self.site)
+        """Coefficients of the material under the tip, with the surface height under it."""
+        p = self._site_params(self.material)
+        if p.scalars[P_SITE_HEIGHT] != self.surface_height:
+            key = f"{self.material}@{self.surface_height!r}"
+            if key not in self._params:
+                scalars = p.scalars.copy()
+                scalars[P_SITE_HEIGHT] = self.surface_height
+                self._params[key] = dataclasses.replace(p, scalars=scalars)
+            p = self._params[key]
+        return p
 
     @property
     def sample_rate(self) -> float:
@@ -77,9 +91,24 @@ class Plant:
         return bool(self.state[K.S_CONTACT])
 
     def set_site(self, site: str) -> None:
-        """Put the tip over another site. The caller retracts first; contact memory is cleared."""
-        self._site_params(site)
+        """Put the tip over another site, at its origin (x, y = 0). The caller retracts
+        first; contact memory is cleared."""
+        material, height = surface_at(self.config, site, 0.0, 0.0)
         self.site = site
+        self.xy = (0.0, 0.0)
+        self.set_surface(material, height)
+
+    def set_xy(self, x: float, y: float) -> None:
+        """Move the tip to (x, y) m on the current site (caller retracts first)."""
+        material, height = surface_at(self.config, self.site, x, y)
+        self.xy = (float(x), float(y))
+        self.set_surface(material, height)
+
+    def set_surface(self, material: str, surface_height: float) -> None:
+        """Material table under the tip and the surface height (m) there; contact memory is
+        cleared (the tip is off the surface when it moves)."""
+        self._site_params(material)
+        self.material, self.surface_height = material, float(surface_height)
         self.prony_x = np.zeros(self.params.prony_a.shape[0])
         self.state[[K.S_FORCE, K.S_FORCE_PREV, K.S_INDENT, K.S_CONTACT]] = 0.0
 
@@ -96,15 +125,16 @@ class Plant:
         ao = np.ascontiguousarray(ao, dtype=np.float64)
         n = ao.shape[0]
         p = self.params
-        noise = self.rng.standard_normal((n, NOISE_CHANNELS))
+        noise = self.rng.standard_normal((n, NOISE_CHANNELS + p.thermal_channels))
         out = PlantOutput(np.empty(n, np.int16), np.empty(n, np.int16), np.empty(n),
                           np.empty(n), np.empty(n), np.empty(n), 0, 0, -1, 0)
         flags = np.zeros(K.N_FLAGS, np.int64)
         flags[K.F_STAGE_STOP] = -1
         K.step_block(ao, noise, p.scalars, p.hyst_r, p.hyst_w, p.mode_phi, p.mode_gamma,
                      p.mode_weight, p.cant_phi, p.cant_chol, p.prony_a, p.prony_b, p.prony_c,
-                     p.prony_j,
-                     self.state, self.hyst_y, self.mode_x, self.prony_x, self.delay,
+                     p.prony_j, p.sub_prony_a, p.sub_prony_b, p.sub_prony_c,
+                     p.filt_phi, p.filt_g1, p.filt_g2, p.filt_c, p.filt_xss,
+                     self.state, self.hyst_y, self.mode_x, self.prony_x, self.delay, self.filt_x,
                      stage_velocity / self.sample_rate, stage_target, stop_deflection,
                      min(abort_volts / p.scalars[3], 1e9),
                      out.ai_codes, out.zsensor_codes, out.z_piezo, out.force, out.indentation,

@@ -9,12 +9,14 @@ linear between samples.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm
 
 from firmware_sim.config import Config
+from firmware_sim.plant.materials import kww_prony
 
 BOLTZMANN = 1.380649e-23  # J/K
 SITES = ("pdms", "sapphire")
@@ -27,7 +29,15 @@ P_SPRING, P_INVOLS, P_SENSOR_NOISE, P_DRIFT_STEP = 9, 10, 11, 12
 P_SITE_HEIGHT, P_C1, P_JEFF = 13, 14, 15
 P_LATENCY, P_HYST_LINEAR = 16, 17
 P_ZSENSOR_GAIN, P_ZSENSOR_NOISE = 18, 19
-N_SCALARS = 20
+# twin physics (issue 10): dynamics, tip shape, adhesion, anti-alias filter
+P_OSCILLATOR, P_ACTUATES_TIP, P_SHAPE, P_TIP_RADIUS, P_ADHESION = 20, 21, 22, 23, 24
+P_SUBSTEPS, P_MASS, P_DAMPING, P_THERMAL_FORCE, P_JEFF_SUB, P_FILTER = 25, 26, 27, 28, 29, 30
+P_SUBSTEP_DT = 31
+N_SCALARS = 32
+SHAPES = {"paraboloid": 0, "sphere": 1, "cone": 2}
+FILTER_ORDER = 4  # the AI anti-alias filter: Butterworth of this order
+# oscillator sub-steps: the free resonance advances at most this many radians per sub-step
+SUBSTEP_PHASE = 0.04
 
 
 @dataclass(frozen=True)
@@ -39,6 +49,7 @@ class Material:
     tau_i: np.ndarray
     poisson: float
     surface_height: float
+    adhesion_force: float = 0.0  # N, DMT pull-off force
 
     @property
     def instantaneous_compliance(self) -> float:
@@ -47,7 +58,32 @@ class Material:
 
 
 def site_material(config: Config, site: str) -> Material:
-    """The contact material of stage site `site` ('pdms' viscoelastic, 'sapphire' elastic)."""
+    """The contact material of the [samples.<site>] table as a Prony series (a KWW creep,
+    `model = "kww"`, realised as a dense Prony series, `materials.kww_prony`), with its DMT
+    adhesion force (N)."""
+    mat = _table_material(config, site)
+    key = f"samples.{site}"
+    if config.get(f"{key}.model", "prony") == "kww":
+        j0, ji, tau_i, _ = kww_prony(config[f"{key}.Jg"], config[f"{key}.Je"],
+                                     config[f"{key}.tau"], config[f"{key}.beta"])
+        mat = dataclasses.replace(mat, J0=j0, Ji=ji, tau_i=tau_i)
+    return dataclasses.replace(mat, adhesion_force=float(config.get(f"{key}.adhesion_force",
+                                                                    0.0)))
+
+
+def _table_material(config: Config, site: str) -> Material:
+    """The contact material of the [samples.<site>] table: a Prony table (J0, Ji, tau_i) or,
+    with `youngs_modulus`, elastic ('pdms' viscoelastic, 'sapphire' elastic by default)."""
+    if site not in ("pdms", "sapphire") and f"samples.{site}.poisson" in config:
+        key = f"samples.{site}"
+        elastic = f"{key}.youngs_modulus" in config
+        return Material(
+            J0=1.0 / config[f"{key}.youngs_modulus"] if elastic else config[f"{key}.J0"],
+            Ji=np.zeros(0) if elastic else np.asarray(config[f"{key}.Ji"], dtype=float),
+            tau_i=np.zeros(0) if elastic else np.asarray(config[f"{key}.tau_i"], dtype=float),
+            poisson=config[f"{key}.poisson"],
+            surface_height=config[f"{key}.surface_height"],
+        )
     if site == "pdms":
         return Material(
             J0=config["samples.pdms.J0"],
@@ -137,10 +173,23 @@ class PlantParams:
     prony_j: np.ndarray  # Ji, 1/Pa
     sample_rate: float
     site: str
+    sub_prony_a: np.ndarray  # the Prony coefficients per oscillator sub-step (dt / substeps)
+    sub_prony_b: np.ndarray
+    sub_prony_c: np.ndarray
+    filt_phi: np.ndarray  # (F, F) AI anti-alias filter, exact first-order-hold discretisation
+    filt_g1: np.ndarray  # (F,) weight of the input at the start of the step
+    filt_g2: np.ndarray  # (F,) weight of the input at the end of the step
+    filt_c: np.ndarray  # (F,) output row
+    filt_xss: np.ndarray  # (F,) filter state at rest for a unit constant input
 
     @property
     def latency(self) -> int:
         return int(self.scalars[P_LATENCY])
+
+    @property
+    def thermal_channels(self) -> int:
+        """Standard normals per sample for the oscillator's thermal force (one per sub-step)."""
+        return int(self.scalars[P_SUBSTEPS]) if self.scalars[P_OSCILLATOR] else 0
 
 
 def plant_params(config: Config, site: str) -> PlantParams:
@@ -182,20 +231,90 @@ def plant_params(config: Config, site: str) -> PlantParams:
                                           config["cantilever.temperature"], dt)
 
     mat = site_material(config, site)
-    a = np.exp(-dt / mat.tau_i)
-    tau = mat.tau_i
-    b = tau * (1.0 - a) / dt
-    # (1/dt) * integral_0^dt exp(-(dt - t)/tau) (t/dt - 1/2) dt, in closed form
-    c = (tau * (1.0 - a) / 2 - tau**2 * (1.0 - a) / dt + tau * a) / dt
+    a, b, c = prony_coefficients(mat.tau_i, dt)
     s[P_SITE_HEIGHT] = mat.surface_height
-    s[P_C1] = contact_constant(config["cantilever.tip_radius"], mat.poisson)
+    shape = config["cantilever.tip_shape"]
+    s[P_SHAPE] = SHAPES[shape]
+    s[P_TIP_RADIUS] = config["cantilever.tip_radius"]
+    s[P_C1] = shape_constant(shape, config["cantilever.tip_radius"],
+                             config["cantilever.tip_half_angle_deg"], mat.poisson)
     s[P_JEFF] = mat.J0 + float(np.sum(mat.Ji * (b + c)))
+    s[P_ADHESION] = mat.adhesion_force
+
+    # oscillator dynamics: tip mass, air damping, thermal force, sub-steps
+    s[P_OSCILLATOR] = 1.0 if config["cantilever.dynamics"] == "oscillator" else 0.0
+    s[P_ACTUATES_TIP] = 1.0 if config["piezo.actuates"] == "tip" else 0.0
+    w0 = 2 * np.pi * config["cantilever.free_resonance_hz"]
+    mass = k / w0**2
+    damping = mass * w0 / config["cantilever.quality_factor"]
+    n_sub = max(1, int(np.ceil(w0 * dt / SUBSTEP_PHASE))) if s[P_OSCILLATOR] else 1
+    hs = dt / n_sub
+    s[P_SUBSTEPS], s[P_MASS], s[P_DAMPING], s[P_SUBSTEP_DT] = n_sub, mass, damping, hs
+    # white force of two-sided PSD 2 kT c, held over a sub-step: variance 2 kT c / hs
+    s[P_THERMAL_FORCE] = np.sqrt(2 * BOLTZMANN * config["cantilever.temperature"] * damping / hs)
+    sa, sb, scc = prony_coefficients(mat.tau_i, hs)
+    s[P_JEFF_SUB] = mat.J0 + float(np.sum(mat.Ji * (sb + scc)))
+
+    fc = config["daq.ai_filter_hz"]
+    s[P_FILTER] = 1.0 if fc > 0 else 0.0
+    f_phi, f_g1, f_g2, f_c, f_xss = anti_alias_filter(fc if fc > 0 else 1.0, hs)
     return PlantParams(
         scalars=s, hyst_r=r, hyst_w=w,
         mode_phi=np.array(phis), mode_gamma=np.array(gammas), mode_weight=np.array(weights),
         cant_phi=cant_phi, cant_chol=cant_chol,
         prony_a=a, prony_b=b, prony_c=c, prony_j=mat.Ji.copy(), sample_rate=fs, site=site,
+        sub_prony_a=sa, sub_prony_b=sb, sub_prony_c=scc,
+        filt_phi=f_phi, filt_g1=f_g1, filt_g2=f_g2, filt_c=f_c, filt_xss=f_xss,
     )
+
+
+def prony_coefficients(tau: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-step Prony recursion coefficients (a_i, b_i, c_i) for retardation times tau (s)
+    and step dt (s), exact for a force that is the parabola through the last three steps."""
+    a = np.exp(-dt / tau)
+    b = tau * (1.0 - a) / dt
+    # (1/dt) * integral_0^dt exp(-(dt - t)/tau) (t/dt - 1/2) dt, in closed form
+    c = (tau * (1.0 - a) / 2 - tau**2 * (1.0 - a) / dt + tau * a) / dt
+    return a, b, c
+
+
+def shape_constant(shape: str, tip_radius: float, half_angle_deg: float,
+                   poisson: float) -> float:
+    """Constant C1 of the creep-form contact law per tip shape (Sneddon), such that
+
+    paraboloid: h^1.5 = C1 * integral J dP, C1 = 3 (1-nu^2) / (4 sqrt R);
+    cone:       h^2 = C1 * integral J dP, C1 = pi (1-nu^2) / (2 tan alpha);
+    sphere:     G(a) = C1 * integral J dP, C1 = 1 - nu^2, with
+                G(a) = ((a^2 + R^2) ln((R+a)/(R-a)) - 2 a R) / 2 and h = (a/2) ln((R+a)/(R-a)).
+    """
+    if shape == "paraboloid":
+        return float(contact_constant(tip_radius, poisson))
+    if shape == "cone":
+        return float(np.pi * (1.0 - poisson**2) / (2.0 * np.tan(np.radians(half_angle_deg))))
+    if shape == "sphere":
+        return float(1.0 - poisson**2)
+    raise ValueError(f"unknown tip shape {shape!r}: expected one of {tuple(SHAPES)}")
+
+
+def anti_alias_filter(cutoff_hz: float, step: float) -> tuple[np.ndarray, ...]:
+    """Butterworth low-pass of order FILTER_ORDER at `cutoff_hz` (analog prototype), exactly
+    discretised for an input linear between steps of `step` s (first-order hold).
+
+    Returns (Phi, G1, G2, C, x_ss): x <- Phi x + G1 u_start + G2 u_end, y = C x; x_ss the state
+    at rest for a unit constant input (DC gain 1).
+    """
+    from scipy.signal import butter, zpk2ss
+
+    a, b, c, _ = zpk2ss(*butter(FILTER_ORDER, 2 * np.pi * cutoff_hz, analog=True, output="zpk"))
+    n = a.shape[0]
+    aug = np.zeros((n + 2, n + 2))
+    aug[:n, :n] = a * step
+    aug[:n, n] = b[:, 0] * step
+    aug[n, n + 1] = 1.0
+    e = expm(aug)
+    phi, ga, gb = e[:n, :n], e[:n, n], e[:n, n + 1]
+    xss = -np.linalg.solve(a, b[:, 0])
+    return tuple(np.ascontiguousarray(v, dtype=float) for v in (phi, ga - gb, gb, c[0], xss))
 
 
 def free_cantilever(k: float, f0: float, q: float, temperature: float,

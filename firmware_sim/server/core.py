@@ -55,6 +55,7 @@ from spmdaq.protocol import (
     LoadWaveform,
     LoadWaveformReply,
     Message,
+    MsgType,
     OutOfOrderSeqError,
     OutOfRangeError,
     ProtocolError,
@@ -76,12 +77,16 @@ from spmdaq.protocol import (
     TriggerSource,
     UnknownTypeError,
     VersionMismatchError,
+    code_to_volts,
     decode_message,
     first_limit_violation,
+    volts_to_code,
     waveform_crc32,
 )
 
 BASE_CLOCK_HZ = 20e6  # sample clock = base clock / integer divisor
+MIN_DIVISOR = 100  # the converters' fastest conversion: 200 kS/s
+MAX_DIVISOR = 2000  # the clock divider's largest setting: 10 kS/s
 MAX_WAVEFORM = 1 << 22
 MAX_CAPTURE = 1 << 22
 AO_FIFO = 1 << 18
@@ -169,13 +174,12 @@ class TargetCore:
         self.engine_lock = threading.Lock()  # held by the run thread and stage motions
         self.ao_range = (-config["daq.ao_range"], config["daq.ao_range"])
         self.ai_range = (-config["daq.ai_range"], config["daq.ai_range"])
+        self.bits = config["daq.bits"]  # AO and AI resolution, advertised in IDENTIFY
         self.block_size = 1000
         self.ai_mask = 1
-        # the slowest clock that still samples every plant mode above Nyquist
-        modes = [config["piezo.resonance_hz"], *config["piezo.higher_modes_hz"],
-                 config["cantilever.free_resonance_hz"]]
-        self.rate_min = max(10e3, 2.02 * max(modes))
-        self.rate_max = 200e3
+        # DAQ facts only: the rates the divided base clock produces (nothing about the plant)
+        self.rate_min = BASE_CLOCK_HZ / MAX_DIVISOR
+        self.rate_max = BASE_CLOCK_HZ / MIN_DIVISOR
         self.limits = Limits(self.ao_range[0], self.ao_range[1], 2 * self.ao_range[1],
                              self.ai_range[1])
         self._clear_all()
@@ -217,12 +221,10 @@ class TargetCore:
         return bin(self.ai_mask).count("1")
 
     def _hold_code(self) -> int:
-        lsb = (self.ao_range[1] - self.ao_range[0]) / 65536
-        return int(np.clip(np.rint(self.engine.hold_volts / lsb), -32768, 32767))
+        return int(volts_to_code(self.engine.hold_volts, *self.ao_range, self.bits))
 
     def _codes_to_volts(self, codes: np.ndarray) -> np.ndarray:
-        lsb = (self.ao_range[1] - self.ao_range[0]) / 65536
-        return codes.astype(np.float64) * lsb
+        return code_to_volts(codes, *self.ao_range, self.bits)
 
     def _require(self, *states: TargetState) -> None:
         if self.state not in states:
@@ -231,27 +233,26 @@ class TargetCore:
     # ---------------------------------------------------------------- entry point
 
     def handle(self, frame: Frame, conn: Connection) -> None:
-        """Execute one well-framed request from `conn` and send its reply (or ERROR)."""
+        """Execute one well-framed request from `conn` and send its reply (or ERROR).
+
+        Checks in this order (docs/protocol.md, 4): HELLO is taken whatever the seq; any
+        other frame before a successful HELLO is VERSION_MISMATCH; then a seq other than the
+        expected one is OUT_OF_ORDER_SEQ (not consumed); a frame with the expected seq is
+        consumed, and only then are its type, payload and fields checked.
+        """
         try:
-            if not 0 < frame.msg_type < 0x80:
-                raise UnknownTypeError(f"type 0x{frame.msg_type:02x} is not a request",
-                                       msg_type=frame.msg_type, seq=frame.seq)
-            msg = decode_message(frame)
-        except ProtocolError as exc:
-            if self._consume_seq(frame, conn, probe_only=True):
-                self._consume_seq(frame, conn)
-            conn.send(ErrorReply.from_exception(exc).encode(frame.seq))
-            return
-        try:
-            if isinstance(msg, Hello):
-                self._hello(msg, frame, conn)
+            if frame.msg_type == MsgType.HELLO:
+                self._hello(decode_message(frame), frame, conn)
                 return
             if conn.version is None:
                 raise VersionMismatchError("HELLO first")
             self._consume_seq(frame, conn)
+            if not 0 < frame.msg_type < 0x80:
+                raise UnknownTypeError(f"type 0x{frame.msg_type:02x} is not a request")
+            msg = decode_message(frame)
             handler = self._HANDLERS.get(type(msg))
             if handler is None:
-                raise OutOfRangeError(f"{type(msg).__name__} is not a request")
+                raise UnknownTypeError(f"{type(msg).__name__} is not a request")
             if isinstance(msg, Fetch):
                 self._fetch(msg, frame.seq, conn)
                 return
@@ -267,17 +268,12 @@ class TargetCore:
             traceback.print_exc()
             conn.send(ErrorReply.from_exception(err).encode(frame.seq))
 
-    def _consume_seq(self, frame: Frame, conn: Connection, probe_only: bool = False) -> bool:
-        if conn.version is None:
-            return False
+    def _consume_seq(self, frame: Frame, conn: Connection) -> None:
+        """Consume the expected seq, or OUT_OF_ORDER_SEQ (detail: the expected seq)."""
         if frame.seq != conn.expected_seq:
-            if probe_only:
-                return False
             raise OutOfOrderSeqError(f"expected seq {conn.expected_seq}, got {frame.seq}",
                                      detail=conn.expected_seq)
-        if not probe_only:
-            conn.expected_seq = (conn.expected_seq + 1) % SEQ_MOD
-        return True
+        conn.expected_seq = (conn.expected_seq + 1) % SEQ_MOD
 
     def _hello(self, msg: Hello, frame: Frame, conn: Connection) -> None:
         lo, hi = max(msg.min_version, PROTOCOL_VERSION), min(msg.max_version, PROTOCOL_VERSION)
@@ -295,8 +291,8 @@ class TargetCore:
     def _identify(self, msg: Identify, conn: Connection) -> IdentifyReply:
         rng = ((self.ao_range[0], self.ao_range[1]),)
         ai_rng = ((self.ai_range[0], self.ai_range[1]),)
-        channels = (ChannelInfo(0, ChannelDirection.AO, 16, "piezo", rng),
-                    *(ChannelInfo(i, ChannelDirection.AI, 16, name, ai_rng)
+        channels = (ChannelInfo(0, ChannelDirection.AO, self.bits, "piezo", rng),
+                    *(ChannelInfo(i, ChannelDirection.AI, self.bits, name, ai_rng)
                       for i, name in enumerate(AI_NAMES)))
         ident = self.identity
         return IdentifyReply(
@@ -313,8 +309,8 @@ class TargetCore:
         self._require(TargetState.IDLE, TargetState.LOADED, TargetState.DONE)
         if not self.rate_min <= msg.sample_rate_hz <= self.rate_max:
             raise OutOfRangeError(f"sample rate {msg.sample_rate_hz:g} Hz outside "
-                                  f"{self.rate_min:g}..{self.rate_max:g} Hz (this plant's modes "
-                                  "must stay below Nyquist)")
+                                  f"{self.rate_min:g}..{self.rate_max:g} Hz (base clock "
+                                  f"{BASE_CLOCK_HZ:g} Hz / {MIN_DIVISOR}..{MAX_DIVISOR})")
         if msg.ao_range_index != 0 or msg.ai_range_index != 0:
             raise OutOfRangeError("range index past the list (one range per channel)")
         if not msg.ai_channels & 1 or msg.ai_channels >= 1 << len(AI_NAMES):
@@ -324,7 +320,7 @@ class TargetCore:
         if not 1 <= msg.block_size * n_ai <= MAX_DATA_SAMPLES:
             raise OutOfRangeError(f"block size {msg.block_size} x {n_ai} channels outside "
                                   f"1..{MAX_DATA_SAMPLES} codes")
-        divisor = max(1, round(BASE_CLOCK_HZ / msg.sample_rate_hz))
+        divisor = min(max(MIN_DIVISOR, round(BASE_CLOCK_HZ / msg.sample_rate_hz)), MAX_DIVISOR)
         actual = BASE_CLOCK_HZ / divisor
         if actual != self.engine.sample_rate:
             with self._engine_free():
@@ -389,7 +385,7 @@ class TargetCore:
         crc = waveform_crc32(staging)
         if crc != msg.crc32:
             raise ChecksumMismatchError(f"waveform CRC is 0x{crc:08x}", detail=crc)
-        bad = first_limit_violation(staging, self.limits, self.ao_range)
+        bad = first_limit_violation(staging, self.limits, self.ao_range, bits=self.bits)
         if bad is not None:
             raise LimitViolationError(
                 f"sample {bad} ({self._codes_to_volts(staging[bad:bad + 1])[0]:.4f} V) breaks "
@@ -409,7 +405,7 @@ class TargetCore:
             if msg.n_samples > len(played):
                 played = np.concatenate([played, played[:1]])  # the wrap step
             bad = first_limit_violation(played[:msg.n_samples + 1], self.limits, self.ao_range,
-                                        previous_code=self._hold_code())
+                                        previous_code=self._hold_code(), bits=self.bits)
             if bad is not None:
                 raise LimitViolationError(f"waveform sample {bad % len(self.waveform)} "
                                           "breaks the AO limits as played",
@@ -488,7 +484,8 @@ class TargetCore:
         if len(codes) > free:
             raise BusyError(f"AO FIFO has room for {free} samples", detail=free)
         prev = self.ao_fifo[-1][-1] if self.ao_fifo else self._last_written
-        bad = first_limit_violation(codes, self.limits, self.ao_range, previous_code=int(prev))
+        bad = first_limit_violation(codes, self.limits, self.ao_range, previous_code=int(prev),
+                                    bits=self.bits)
         if bad is not None:
             raise LimitViolationError(f"chunk sample {bad} breaks the AO limits", detail=bad)
         self.ao_fifo.append(codes)
@@ -589,8 +586,8 @@ class TargetCore:
                 self.cond.notify_all()
 
     def _deflection_violation(self, codes: np.ndarray) -> int | None:
-        lsb = (self.ai_range[1] - self.ai_range[0]) / 65536
-        over = np.flatnonzero(np.abs(codes.astype(np.float64) * lsb) > self.limits.deflection_max_v)
+        volts = code_to_volts(codes, *self.ai_range, self.bits)
+        over = np.flatnonzero(np.abs(volts) > self.limits.deflection_max_v)
         return int(over[0]) if over.size else None
 
     def _ai_rows(self, out) -> np.ndarray:

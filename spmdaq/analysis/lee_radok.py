@@ -78,9 +78,10 @@ def default_segment_length(n_samples: int, sample_rate: float, f_lo: float) -> i
 
 
 def _validated_records(
-    force: ArrayLike, indentation: ArrayLike, sample_rate: float
+    force: ArrayLike, indentation: ArrayLike, sample_rate: float, geometry=None
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Return (force, q = clip(h, 0)^(3/2)) after checking shapes and values."""
+    """Return (force, q) after checking shapes and values: q = clip(h, 0)^(3/2), or
+    geometry(h) (the tip's f(h) in m^2) when given."""
     p = np.asarray(force, dtype=float)
     h = np.asarray(indentation, dtype=float)
     if p.ndim != 1 or h.ndim != 1:
@@ -100,7 +101,7 @@ def _validated_records(
             "mostly out of contact or the sign/reference of the indentation is wrong "
             "(indentation = deflection on reference - deflection on sample, positive into it)"
         )
-    q = np.clip(h, 0.0, None) ** 1.5
+    q = np.clip(h, 0.0, None) ** 1.5 if geometry is None else np.asarray(geometry(h), float)
     return p, q
 
 
@@ -180,6 +181,7 @@ def estimate_complex_compliance_periodic(
     *,
     band: tuple[float, float] = (1.0, 4500.0),
     skip_periods: int = 0,
+    geometry=None,
 ) -> ComplianceSpectrum:
     """``J*(w)`` for a periodic excitation (e.g. the seed's 6 s noise cascaded three times).
 
@@ -190,9 +192,17 @@ def estimate_complex_compliance_periodic(
     ``J* = sum_k conj(P_k) Q_k / (C1 sum_k |P_k|^2)`` and the coherence is estimated across
     periods, so it is only informative for ``n_averages >= 2``. Units as in
     :func:`estimate_complex_compliance`.
+
+    geometry: optional f(h) of the tip (m -> m^2, `spmdaq.contact.geometry_function`); then
+    q = f(h) and ``J* = S_Pq / ((1 - nu^2) S_PP)`` (tip_radius is not used). The default is
+    the paraboloid, i.e. q = h^(3/2) with C1.
     """
-    p, q = _validated_records(force, indentation, sample_rate)
-    c1 = contact_constant(tip_radius, poisson)
+    p, q = _validated_records(force, indentation, sample_rate, geometry)
+    if geometry is None:
+        c1 = contact_constant(tip_radius, poisson)
+    else:
+        contact_constant(1.0, poisson)  # validates nu
+        c1 = 1.0 - float(poisson) ** 2
     period = int(period_samples)
     skip = int(skip_periods)
     if period < 4:

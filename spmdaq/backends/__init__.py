@@ -1,7 +1,7 @@
 """Backend registry: URL scheme -> backend class, through the ``spmdaq.backends`` entry points.
 
-Built-in: ``emu``, ``serial``, ``tcp``. A vendor package registers its own, e.g. in its
-pyproject.toml::
+Built-in: ``emu``, ``serial``, ``tcp``, ``nidaqmx`` (NI-DAQmx, needs the ``ni`` extra). A
+vendor package registers its own, e.g. in its pyproject.toml::
 
     [project.entry-points."spmdaq.backends"]
     acme = "acme_spm.backend:AcmeBackend"
@@ -18,6 +18,7 @@ _BUILTIN = {
     "emu": "spmdaq.backends.protocol:EmuBackend",
     "serial": "spmdaq.backends.protocol:SerialBackend",
     "tcp": "spmdaq.backends.protocol:TcpBackend",
+    "nidaqmx": "spmdaq.backends.nidaqmx:NidaqmxBackend",  # extra 'ni': nidaqmx[grpc]
 }
 
 

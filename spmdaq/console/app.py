@@ -203,6 +203,14 @@ class ConsoleApp:
             if config is not None:
                 s.set_config(config)  # checked now, before the job starts
             self._start("measure", s.measure, None, out)
+        elif name == "map":
+            if args[:1] == ("resume",) and len(args) == 2:
+                self._start("map", s.map, None, None, None, args[1], True)
+            elif len(args) in (3, 4) and args[0] != "resume":
+                self._start("map", s.map, args[0], args[1], args[2],
+                            args[3] if len(args) == 4 else None, False)
+            else:
+                raise ConsoleError("usage: x SITE NXxNY SIZE [OUT.h5]  or  x resume OUT.h5")
         elif name == "stop":
             if not s.stop():
                 s.log("info", "nothing to stop")
@@ -365,7 +373,11 @@ class _LogToConsole(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         try:
             level = "error" if record.levelno >= logging.ERROR else "warning"
-            self.session.log(level, f"{record.name}: {record.getMessage()}")
+            # one line for the operator: some libraries (python-can's socketcand) put a
+            # formatted traceback into the message text itself
+            text = record.getMessage().split("Traceback (most recent call last)")[0]
+            text = " ".join(text.split()) or "(no message)"
+            self.session.log(level, f"{record.name}: {text}")
         except Exception:  # logging must never break the console
             pass
 

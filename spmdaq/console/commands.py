@@ -38,7 +38,11 @@ COMMANDS: tuple[CommandSpec, ...] = (
                 needs_target=True, job=True),
     CommandSpec("measure", "m", "[CONFIG.toml] [OUT.h5]", "the whole measurement, record and "
                 "analysis", max_args=2, needs_target=True, job=True),
-    CommandSpec("stop", "s", "", "stop learn/measure at the next safe point, park the drive"),
+    CommandSpec("map", "x", "SITE NXxNY SIZE [OUT.h5] | resume OUT.h5", "a broadband map "
+                "(docs/maps.md), live coarse map of the instantaneous modulus; s stops, "
+                "map resume OUT.h5 finishes it", max_args=4, needs_target=True, job=True),
+    CommandSpec("stop", "s", "", "stop learn/measure/map at the next safe point, park the "
+                "drive"),
     CommandSpec("analyze", "n", "[RECORD.h5]", "Prony table and moduli of the last "
                 "measurement or a record", max_args=1, job=True),
     CommandSpec("plot", "p", "[RECORD.h5]", "figures of a record (spmdaq plot)", max_args=1,

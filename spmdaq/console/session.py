@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import inspect
+import math
 import shutil
 import subprocess
 import sys
@@ -356,7 +357,7 @@ class Session:
         run = RunView(st.state.name, st.sample_counter, st.tet_min, st.tet_mean, st.tet_max,
                       st.overruns, _fault_text(st.fault), lim.ao_min_v, lim.ao_max_v,
                       lim.ao_slew_v_per_sample, lim.deflection_max_v,
-                      float(code_to_volts(st.ao_hold_code, *dev.ao_range)))
+                      float(code_to_volts(st.ao_hold_code, *dev.ao_range, dev.ao_bits)))
         stage = None
         note = None
         if self.stage_ok and not self.poll_stage:
@@ -415,7 +416,8 @@ class Session:
         return _plan_runner_class()(
             dev, None, sample_rate=self.cfg["measure"]["sample_rate"], reporter=self.report,
             stage_timeout=self.cfg["approach"]["timeout"],
-            should_stop=self.stop_event.is_set if stoppable else None, on_capture=on_capture)
+            should_stop=self.stop_event.is_set if stoppable else None, on_capture=on_capture,
+            invols_nm_per_volt=self._calibration().invols_nm_per_volt)
 
     def show_capture(self, deflection_volts: np.ndarray, sample_rate: float, what: str) -> None:
         """Make `deflection_volts` (V) the live deflection trace (converted to m)."""
@@ -483,7 +485,9 @@ class Session:
         a, load = self.cfg["approach"], self.cfg["measure"]["normal_load"]
         with self.lock:
             self.state.job_step = f"approaching to {load * 1e9:g} nm of deflection"
-        if not stage.approach(load, a["max_travel"], timeout=a["timeout"]):
+        # the stage stops on volts: the load converted with this session's sensitivity
+        volts = load / self._calibration().invols
+        if not stage.approach(volts, a["max_travel"], timeout=a["timeout"]):
             raise ConsoleError(f"the setpoint was not reached within {a['max_travel'] * 1e6:g}"
                                " um of travel: check the sample, or raise approach.max_travel")
         s = stage.status()
@@ -650,6 +654,76 @@ class Session:
         self.summary = summary
         self._show_summary(summary, out)
 
+    def map(self, site: str | None, grid: str | None, size: str | None, out: str | None,
+            resume: bool) -> None:
+        """Job: a broadband map (spmdaq.maps.acquire.run_map) on the connected target, with
+        a live coarse map of the instantaneous modulus; `s` stops it between messages and
+        `map resume OUT.h5` finishes it later."""
+        from spmdaq.maps.acquire import MapOptions, run_map
+        from spmdaq.maps.grid import parse_grid, parse_size
+
+        dev = self.require_device()
+        if resume:
+            opts = MapOptions(resume=out)
+        else:
+            try:
+                nx_ny, lx_ly = parse_grid(grid or ""), parse_size(size or "")
+            except ValueError as exc:
+                raise ConsoleError(str(exc)) from None
+            out = out or _dt.datetime.now().strftime("map-%Y%m%d-%H%M%S.h5")
+            opts = MapOptions(site=site, grid=nx_ny, size=lx_ly, config=self.config_path,
+                              out=out)
+        with self.lock:
+            self.state.map = None
+            self.state.record_path = str(Path(out).resolve())
+            self.state.record_status = "being written"
+        try:
+            summary = run_map(opts, reporter=self._report_map, device=dev, live=True,
+                              should_stop=self.stop_event.is_set)
+        except KeyboardInterrupt:
+            with self.lock:
+                self.state.record_status = "incomplete: stopped by the operator"
+            self.make_safe(dev)
+            if dev.stage.status().in_contact:  # off the surface: a map resumes with a move
+                d = self.cfg["approach"]["retract_distance"]
+                dev.stage.retract(d, timeout=self.cfg["approach"]["timeout"])
+                self.log("info", f"retracted by {d * 1e6:g} um")
+            self.log("warning", f"map stopped by the operator; finish it with: "
+                     f"x resume {out}")
+            return
+        except BaseException:
+            with self.lock:
+                self.state.record_status = "incomplete"
+            self.make_safe(dev)
+            raise
+        with self.lock:
+            self.state.record_status = "complete"
+        self.log("info", f"map done: {summary['pixels_ok']}/{summary['pixels']} pixels ok, "
+                 f"{summary['time_per_pixel_s']:.3f} s per pixel; spmdaq analyze {out}")
+
+    def _report_map(self, kind: str, payload: Any) -> None:
+        from spmdaq.console.state import MapView
+
+        if kind == "map_start":
+            g = payload["grid"]
+            with self.lock:
+                self.state.map = MapView(g.nx, g.ny, [[math.nan] * g.nx for _ in range(g.ny)],
+                                         payload["done"], payload["n"],
+                                         self.state.record_path or "")
+        elif kind == "pixel":
+            with self.lock:
+                if self.state.map is not None:
+                    self.state.map.done += 1
+                self.state.job_step = (f"map: pixel {payload['k'] + 1}, "
+                                       f"{payload.get('experiment_s', 0):.3f} s")
+        elif kind == "pixel_analysis":
+            with self.lock:
+                if self.state.map is not None:
+                    self.state.map.modulus[payload["j"]][payload["i"]] = float(
+                        payload["instantaneous_modulus"])
+        else:
+            self.report(kind, payload)
+
     def close_for_exclusive_use(self) -> None:
         """Release a link the measurement must own (a serial port has one client)."""
         dev, self.device = self.device, None
@@ -761,15 +835,10 @@ class Session:
                            "only a run that reached the analysis has one")
 
     def plot(self, path: str | None) -> None:
-        """Job: `spmdaq plot RECORD` if this installation has it."""
-        from spmdaq.cli import build_parser
-
+        """Job: `spmdaq plot RECORD` (in a child process, beside the record)."""
         path = path or self.state.record_path
         if path is None:
             raise ConsoleError("no record yet: type m to measure, or p RECORD.h5")
-        if "plot" not in _subcommands(build_parser()):
-            raise ConsoleError(f"plot is not available in this installation (no `spmdaq "
-                               f"plot`); the record is {path}")
         proc = subprocess.run([sys.executable, "-m", "spmdaq", "plot", str(path)],
                               capture_output=True, text=True, timeout=600,
                               cwd=str(Path(path).resolve().parent))
@@ -810,15 +879,6 @@ def _plan(plan_fn, *args: Any, latency: int):
     if "latency" in inspect.signature(plan_fn).parameters:
         return plan_fn(*args, latency=latency)
     return plan_fn(*args)
-
-
-def _subcommands(parser) -> set[str]:
-    import argparse
-
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            return set(action.choices)
-    return set()
 
 
 def _fault_text(fault) -> str:

@@ -85,6 +85,19 @@ class AnalysisView:
 
 
 @dataclass
+class MapView:
+    """The live map: instantaneous modulus (Pa) per pixel as pixels are analysed, NaN
+    until then (rows = y)."""
+
+    nx: int
+    ny: int
+    modulus: list[list[float]]
+    done: int = 0
+    total: int = 0
+    record: str = ""
+
+
+@dataclass
 class LogLine:
     level: str  # "info", "warning", "error"
     text: str
@@ -117,6 +130,7 @@ class ConsoleState:
     miic_max_iterations: int = 0
     miic_title: str = ""
     analysis: AnalysisView | None = None
+    map: MapView | None = None  # the live map of `map`
     alert: LogLine | None = None  # the latest error or warning, shown prominently
     log: list[LogLine] = field(default_factory=list)
     prompt: str = ""  # the command line being typed

@@ -11,6 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 from rich.console import Console, Group, RenderableType
 from rich.panel import Panel
 from rich.progress_bar import ProgressBar
@@ -18,7 +19,7 @@ from rich.table import Table
 from rich.text import Text
 
 from spmdaq.console.commands import help_rows
-from spmdaq.console.state import AnalysisView, ConsoleState, MiicRow
+from spmdaq.console.state import AnalysisView, ConsoleState, MapView, MiicRow
 
 SPARK = "▁▂▃▄▅▆▇█"
 _PREFIXES = {-12: "p", -9: "n", -6: "u", -3: "m", 0: "", 3: "k", 6: "M", 9: "G"}
@@ -181,6 +182,39 @@ def _analysis(a: AnalysisView) -> Panel:
                  title_align="left", border_style="magenta")
 
 
+MAP_SHADES = " .:-=+*#%@"  # softest .. stiffest
+
+
+def map_panel(m: MapView, max_cols: int = 32, max_rows: int = 12) -> Panel:
+    """The live map, coarse: blocks of pixels averaged (log modulus) into at most
+    max_cols x max_rows cells, shaded from the softest to the stiffest so far."""
+    values = np.log10(np.where(np.asarray(m.modulus, dtype=float) > 0,
+                               np.asarray(m.modulus, dtype=float), np.nan))
+    by, bx = max(1, math.ceil(m.ny / max_rows)), max(1, math.ceil(m.nx / max_cols))
+    rows, cols = math.ceil(m.ny / by), math.ceil(m.nx / bx)
+    cells = np.full((rows, cols), np.nan)
+    for r in range(rows):
+        for c in range(cols):
+            block = values[r * by:(r + 1) * by, c * bx:(c + 1) * bx]
+            if np.any(np.isfinite(block)):
+                cells[r, c] = np.nanmean(block)
+    lo, hi = (np.nanmin(cells), np.nanmax(cells)) if np.any(np.isfinite(cells)) else (0, 0)
+    span = hi - lo if hi > lo else 1.0
+    lines = []
+    for r in range(rows - 1, -1, -1):  # y up
+        line = ""
+        for c in range(cols):
+            v = cells[r, c]
+            line += "?" if not np.isfinite(v) else MAP_SHADES[
+                int(round((v - lo) / span * (len(MAP_SHADES) - 1)))]
+        lines.append("".join(ch * 2 for ch in line) if cols <= 16 else line)  # square cells
+    legend = (f"instantaneous modulus {10**lo / 1e3:.0f} kPa ' ' .. '@' {10**hi / 1e3:.0f} kPa"
+              if np.any(np.isfinite(cells)) else "instantaneous modulus: waiting for pixels")
+    body = Text("\n".join(lines) + f"\n{legend} · ? = not yet analysed")
+    return Panel(body, title=f"map {m.nx}x{m.ny} · {m.done}/{m.total} pixels · {m.record}",
+                 title_align="left")
+
+
 def _offers(state: ConsoleState) -> Panel | None:
     if state.connection == "connected" or not state.offers:
         return None
@@ -243,6 +277,8 @@ def _compose(state: ConsoleState, layout: _Layout) -> Group:
     for panel in (_offers(state), _activity(state, layout.miic_rows)):
         if panel is not None:
             parts.append(panel)
+    if state.map is not None and (layout.analysis or state.job is not None):
+        parts.append(map_panel(state.map))
     if state.analysis is not None and (layout.analysis or state.job is None):
         parts.append(_analysis(state.analysis))
     if state.show_help and layout.help:

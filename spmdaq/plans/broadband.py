@@ -45,11 +45,30 @@ class Calibration:
     source: str  # "calibrated" or "configured"
     thermal: Any = None
     invols_fit: Any = None
+    resonance_hz: float = float("nan")  # free resonance (thermal fit, or configured)
+    quality_factor: float = float("nan")
+    uncertainty: dict = field(default_factory=dict)  # relative std: <name>_rel_std -> value
 
     @property
     def invols(self) -> float:
         """Deflection sensitivity in m/V."""
         return self.invols_nm_per_volt * 1e-9
+
+    def record_attrs(self) -> dict[str, Any]:
+        """The /calibration attributes (also what a resumed run reads back)."""
+        return {"source": self.source, "spring_constant": self.spring_constant,
+                "invols_nm_per_volt": self.invols_nm_per_volt,
+                "resonance_hz": self.resonance_hz, "quality_factor": self.quality_factor,
+                **self.uncertainty}
+
+    @classmethod
+    def from_attrs(cls, a: dict) -> Calibration:
+        """From /calibration attributes (a resumed run); missing resonance/Q stay NaN."""
+        unc = {k: float(v) for k, v in a.items() if str(k).endswith("_rel_std")}
+        return cls(float(a["spring_constant"]), float(a["invols_nm_per_volt"]),
+                   str(a["source"]), resonance_hz=float(a.get("resonance_hz", float("nan"))),
+                   quality_factor=float(a.get("quality_factor", float("nan"))),
+                   uncertainty=unc)
 
 
 @dataclass
@@ -117,7 +136,8 @@ def force_curve(site: str, cfg: dict, latency: int) -> Plan:
     fs = cfg["measure"]["sample_rate"]
     ao = cal.force_curve_waveform(fs, retract_volts=c["force_curve_retract_volts"],
                                   duration=c["force_curve_duration"],
-                                  overshoot_volts=c["force_curve_overshoot_volts"])
+                                  overshoot_volts=c["force_curve_overshoot_volts"],
+                                  dwell=c.get("force_curve_dwell", 0.0))
     extend_start = cal.extension_start(ao, latency_samples=latency)
     extend_stop = int(np.argmax(ao)) + latency
     capture = yield msg("run", ao, BOTH)
@@ -151,15 +171,17 @@ def calibrate(cfg: dict, latency: int, resume: ResumeState | None = None) -> Pla
     c = cfg["calibration"]
     resume = resume or ResumeState()
     if resume.calibration is not None:
-        a = resume.calibration
         yield msg("progress", "step", "calibration: taken from the record (resumed run)")
-        return Calibration(float(a["spring_constant"]), float(a["invols_nm_per_volt"]),
-                           str(a["source"]))
+        result = Calibration.from_attrs(resume.calibration)
+        yield msg("sensitivity", result.invols_nm_per_volt)
+        return result
+    # approaches before the calibration convert their load with the configured sensitivity
+    yield msg("sensitivity", c["invols_nm_per_volt"])
     if c["skip"]:
-        result = Calibration(c["spring_constant"], c["invols_nm_per_volt"], "configured")
-        yield msg("record", "calibration", {}, attrs={
-            "source": "configured", "spring_constant": result.spring_constant,
-            "invols_nm_per_volt": result.invols_nm_per_volt})
+        result = Calibration(c["spring_constant"], c["invols_nm_per_volt"], "configured",
+                             resonance_hz=c.get("resonance_hz", float("nan")),
+                             quality_factor=c.get("quality_factor", float("nan")))
+        yield msg("record", "calibration", {}, attrs=result.record_attrs())
         return result
     yield msg("progress", "step", "calibration: deflection sensitivity on sapphire")
     yield msg("move_to", "sapphire")
@@ -167,6 +189,7 @@ def calibrate(cfg: dict, latency: int, resume: ResumeState | None = None) -> Pla
                                 group=resume.group("calibration/sapphire"))
     ext = curve.extension
     inv = cal.invols_from_force_curve(curve.z[ext], curve.deflection_volts[ext])
+    yield msg("sensitivity", inv.invols_nm_per_volt)  # later approaches: the calibrated one
     yield msg("retract", cfg["approach"]["retract_distance"])
     yield msg("progress", "step", "calibration: thermal noise of the free cantilever")
     fs = cfg["measure"]["sample_rate"]
@@ -174,9 +197,19 @@ def calibrate(cfg: dict, latency: int, resume: ResumeState | None = None) -> Pla
     capture = yield msg("run", np.zeros(n), ("deflection",))
     d = capture.volts["deflection"] * inv.invols_nm_per_volt * 1e-9
     thermal = cal.thermal_spring_constant(d, fs, c["temperature"],
-                                          correction=c["thermal_correction"])
+                                          correction=c["thermal_correction"],
+                                          ai_filter_hz=c.get("ai_filter_hz", 0.0))
+    thermal_std = cal.thermal_fit_std(thermal)
+    n_inv, r2 = max(getattr(inv, "n_points", 3), 3), min(getattr(inv, "r2", 1.0), 1.0)
+    invols_rel = float(np.sqrt(max(1.0 - r2, 0.0) / (max(r2, 1e-12) * (n_inv - 2))))
     result = Calibration(thermal.spring_constant, inv.invols_nm_per_volt, "calibrated",
-                         thermal, inv)
+                         thermal, inv, resonance_hz=thermal.resonance_hz,
+                         quality_factor=thermal.quality_factor,
+                         uncertainty={
+                             "spring_constant_rel_std": thermal_std["spring_constant"],
+                             "resonance_rel_std": thermal_std["resonance_hz"],
+                             "quality_factor_rel_std": thermal_std["quality_factor"],
+                             "invols_rel_std": invols_rel})
     yield msg("record", "calibration/thermal",
               {"deflection": capture.volts["deflection"], "freq": thermal.freq_hz,
                "psd": thermal.psd},
@@ -186,9 +219,7 @@ def calibrate(cfg: dict, latency: int, resume: ResumeState | None = None) -> Pla
                      "correction": thermal.correction, "temperature": c["temperature"]},
               units={"deflection": "V", "freq": "Hz", "psd": "m^2/Hz"})
     yield msg("record", "calibration", {}, attrs={
-        "source": "calibrated", "spring_constant": result.spring_constant,
-        "invols_nm_per_volt": result.invols_nm_per_volt,
-        "invols_r2": getattr(inv, "r2", float("nan"))})
+        **result.record_attrs(), "invols_r2": getattr(inv, "r2", float("nan"))})
     yield msg("checkpoint", "calibration")
     yield msg("move_to", "pdms")
     return result
@@ -233,6 +264,7 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
     if resume.probe is not None:
         a = resume.probe
         alpha, dc_input, dc_gain = float(a["alpha"]), float(a["dc_input"]), float(a["dc_gain"])
+        prior = None
         hold = 0.0
         yield msg("progress", "step", f"MIIC: going on from recorded trial "
                   f"{resume.next_iteration - 1} (resumed run)")
@@ -244,7 +276,10 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
         response = estimate_frequency_response(probe, z_probe, copies=p["copies"],
                                                sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"])
         choice = choose_alpha(response, zd)
-        alpha, dc_input, dc_gain = choice.alpha, choice.dc_input, choice.dc_gain
+        # the per-bin first trial: the probe's measured inverse (issue 14), and the probe's
+        # gain where a trial's own output is too small to divide by
+        alpha, dc_input, dc_gain = choice.alpha_spectrum, choice.dc_input, choice.dc_gain
+        prior = response
         yield msg("record", "miic/probe", {"drive": probe, "response": z_probe},
                   attrs={"alpha": choice.alpha, "dc_input": choice.dc_input,
                          "dc_gain": choice.dc_gain, "peak_gain": choice.peak_gain},
@@ -257,7 +292,7 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
                           copies=p["copies"], target_error=mi["target_error"],
                           max_iterations=mi["max_iterations"],
                           initial_input=resume.last_drive,
-                          first_iteration=resume.next_iteration)
+                          first_iteration=resume.next_iteration, prior=prior)
     u = learner.first_input()
     verdict = "iteration_limit"
     while True:
@@ -276,7 +311,7 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
                   attrs={"rms_error": m.in_band, "rms_error_full_band": m.full_band,
                          "max_error": m.max_error, "dc_error": m.dc_error,
                          "verdict": str(step.verdict), "updated_bins":
-                         int(step.update_mask.sum())},
+                         int(step.update_mask.sum()), "noise_floor": step.noise_floor},
                   units={"drive": "V", "response": "m"})
         yield msg("progress", "miic", step)
         yield msg("checkpoint", f"miic_{step.iteration:03d}")
@@ -289,6 +324,11 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
     if verdict == "diverging":
         yield msg("progress", "warning", "MIIC error grew twice in a row; using the best "
                   "drive so far")
+    elif verdict == "noise_floor":
+        floor = result.miic_steps[-1].noise_floor
+        yield msg("progress", "warning", f"MIIC stopped at its noise floor: the steady copies' "
+                  f"spread implies {floor:.2%} in-band error, above the target "
+                  f"{mi['target_error']:.2%}; more copies or less noise lower it")
     return hold
 
 

@@ -16,9 +16,11 @@ from typing import Any
 class Msg:
     """One instruction: `command` with its arguments.
 
-    Commands: reset(seed), identify(), run(ao, channels) -> Capture, approach(setpoint,
-    max_travel) -> bool, retract(distance), move_to(site), status() -> RunStatus,
-    record(group, arrays, attrs, units), progress(kind, payload), checkpoint(step, info).
+    Commands: reset(seed), identify(), run(ao, channels) -> Capture, sensitivity(invols
+    nm/V: what later approaches convert their load with), approach(setpoint m of deflection,
+    max_travel m) -> bool (the stage stops on setpoint / invols volts), retract(distance),
+    move_to(site), status() -> RunStatus, record(group, arrays, attrs, units),
+    progress(kind, payload), checkpoint(step, info).
     """
 
     command: str

@@ -23,8 +23,12 @@ class PlanRunner:
 
     def __init__(self, device, record=None, *, sample_rate: float = 50e3,
                  reporter: Reporter | None = None, stage_timeout: float = 60.0,
-                 should_stop: Callable[[], bool] | None = None):
+                 should_stop: Callable[[], bool] | None = None,
+                 invols_nm_per_volt: float | None = None):
         self.device = device
+        # the host's deflection sensitivity (nm/V): it turns an approach load (m) into the
+        # volts the stage stops on; plans set it (configured, then calibrated) by "sensitivity"
+        self.invols_nm_per_volt = invols_nm_per_volt
         self.record = record
         self.sample_rate = sample_rate
         self.reporter = reporter or (lambda kind, payload: None)
@@ -71,8 +75,17 @@ class PlanRunner:
 
     # ---------------------------------------------------------------- stage
 
+    def _do_sensitivity(self, invols_nm_per_volt: float) -> None:
+        self.invols_nm_per_volt = float(invols_nm_per_volt)
+
     def _do_approach(self, setpoint: float, max_travel: float) -> bool:
-        return self.device.stage.approach(setpoint, max_travel, timeout=self.stage_timeout)
+        """Approach to a load of `setpoint` m of deflection: the stage stops on the volts that
+        load gives with the host's current sensitivity."""
+        if not self.invols_nm_per_volt:
+            raise ValueError("approach: no deflection sensitivity to convert the setpoint to "
+                             "volts (a plan sends 'sensitivity' before approaching)")
+        volts = setpoint / (self.invols_nm_per_volt * 1e-9)
+        return self.device.stage.approach(volts, max_travel, timeout=self.stage_timeout)
 
     def _do_retract(self, distance: float) -> None:
         self.device.stage.retract(distance, timeout=self.stage_timeout)

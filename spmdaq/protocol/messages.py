@@ -4,7 +4,8 @@ Every message is a dataclass with ``pack() -> bytes`` (the frame payload) and th
 ``unpack(payload) -> message``. ``unpack`` raises BadLengthError when the payload size or
 layout is wrong and OutOfRangeError when an enumerated field holds an unknown value.
 All integers are little endian; floats are IEEE 754 (f32/f64) little endian.
-Sample codes are int16 (see :func:`code_to_volts`) and are held as ``array('h')``.
+Sample codes are signed `bits`-bit values carried as int16 (see :func:`code_to_volts`) and are
+held as ``array('h')``.
 """
 
 from __future__ import annotations
@@ -151,21 +152,33 @@ def waveform_crc32(codes: Iterable[int]) -> int:
     return zlib.crc32(codes_to_bytes(as_codes(codes)))
 
 
-def code_to_volts(code: Any, v_min: float = -10.0, v_max: float = 10.0) -> Any:
-    """Volts of int16 code(s) on range [v_min, v_max]: mid + code * span / 65536.
+def code_to_volts(code: Any, v_min: float = -10.0, v_max: float = 10.0, bits: int = 16) -> Any:
+    """Volts of signed `bits`-bit code(s) on range [v_min, v_max]: mid + code * span / 2**bits.
 
-    Works on scalars and numpy arrays. On +/-10 V one code is 20/65536 V = 305.2 uV,
-    code -32768 is -10 V and code 32767 is +9.999695 V.
+    The one definition of code <-> volts, used by the host and the target alike; `bits` and
+    the range come from IDENTIFY (a channel's `bits` and `ranges`). Codes travel as int16, so
+    `bits` is 1..16 and a `bits`-bit code lies in -2**(bits-1) .. 2**(bits-1) - 1. Works on
+    scalars and numpy arrays. On +/-10 V at 16 bits one code is 20/65536 V = 305.2 uV, code
+    -32768 is -10 V and code 32767 is +9.999695 V; at 12 bits one code is 20/4096 V = 4.88 mV.
     """
-    return 0.5 * (v_min + v_max) + np.asarray(code, dtype=np.float64) * ((v_max - v_min) / 65536.0)
+    return 0.5 * (v_min + v_max) + np.asarray(code, dtype=np.float64) * (
+        (v_max - v_min) / float(1 << _bits(bits)))
 
 
-def volts_to_code(volts: Any, v_min: float = -10.0, v_max: float = 10.0) -> Any:
-    """Nearest int16 code(s) for ``volts`` (V), saturating at -32768 / 32767."""
+def volts_to_code(volts: Any, v_min: float = -10.0, v_max: float = 10.0, bits: int = 16) -> Any:
+    """Nearest `bits`-bit code(s) for ``volts`` (V) as int16, saturating at
+    -2**(bits-1) / 2**(bits-1) - 1 (see :func:`code_to_volts`)."""
+    n = _bits(bits)
     scaled = (np.asarray(volts, dtype=np.float64) - 0.5 * (v_min + v_max)) * (
-        65536.0 / (v_max - v_min)
+        float(1 << n) / (v_max - v_min)
     )
-    return np.clip(np.rint(scaled), -32768, 32767).astype(np.int16)
+    return np.clip(np.rint(scaled), -(1 << (n - 1)), (1 << (n - 1)) - 1).astype(np.int16)
+
+
+def _bits(bits: int) -> int:
+    if not 1 <= int(bits) <= 16:
+        raise ValueError(f"converter resolution {bits} bits: codes are int16, so 1..16")
+    return int(bits)
 
 
 def first_limit_violation(
@@ -173,18 +186,19 @@ def first_limit_violation(
     limits: Limits,
     ao_range: tuple[float, float] = (-10.0, 10.0),
     previous_code: int | None = None,
+    bits: int = 16,
 ) -> int | None:
     """Index of the first AO sample breaking ``limits``, or None when all are allowed.
 
     A sample k violates when its volts lie outside [ao_min_v, ao_max_v] or when
     |V[k] - V[k-1]| > ao_slew_v_per_sample; for k = 0 the previous sample is
     ``previous_code`` (the held AO value) and no slew check is made if it is None.
-    Comparisons are in float64 on the (float32) limit values.
+    Comparisons are in float64 on the (float32) limit values. `bits`: the AO resolution.
     """
-    v = code_to_volts(np.asarray(as_codes(codes), dtype=np.int16), *ao_range)
+    v = code_to_volts(np.asarray(as_codes(codes), dtype=np.int16), *ao_range, bits)
     bad = (v < limits.ao_min_v) | (v > limits.ao_max_v)
     if v.size:
-        prev = v[0] if previous_code is None else code_to_volts(previous_code, *ao_range)
+        prev = v[0] if previous_code is None else code_to_volts(previous_code, *ao_range, bits)
         steps = np.abs(np.diff(v, prepend=prev))
         bad |= steps > limits.ao_slew_v_per_sample
     hits = np.flatnonzero(bad)

@@ -1,9 +1,12 @@
 """Emulator throughput and realtime pacing.
 
 Prints, in one run:
-- simulated samples per second of the full plant (freerun, one core) next to the pure-Python
-  form of the very same per-sample step (`step_block.py_func`), and their ratio;
-- a realtime run at 100 kS/s in the target process: overruns and task execution time (TET).
+- simulated samples per second of the full plant (freerun, one core), default (the realistic
+  bench) and the seed's idealisation (configs/seed_ideal.toml), next to the pure-Python form
+  of the very same per-sample step (`step_block` and every helper it calls interpreted:
+  `.py_func`), and their ratio;
+- a realtime run at 100 kS/s in the target process: overruns and task execution time (TET);
+- the realtime check at the default 50 kS/s: zero overruns over 2 s (exit status 1 if not).
 
     python tools/bench/emulator.py [--realtime-seconds 30] [--rate 100e3]
 """
@@ -30,20 +33,27 @@ def broadband_drive(n: int) -> np.ndarray:
     return 1.5 + 0.04 * np.convolve(rng.standard_normal(n), np.ones(4) / 4, mode="same")
 
 
-def samples_per_second(config, n: int, block: int, pure: bool = False) -> float:
+def samples_per_second(config, n: int, block: int, pure: bool = False,
+                       offset: float = 1.5) -> tuple[float, float]:
+    """Plant samples per second, on the wall clock and per second of this process's CPU time
+    (the latter is what the plant costs; the former also counts what other processes on a
+    loaded machine take from it); `pure`: every compiled function of the kernel module
+    (step_block and all the helpers it calls) swapped for its interpreted Python form."""
     plant = Plant(config, site="pdms", stage_z=-config["samples.pdms.surface_height"])
-    ao = broadband_drive(n)
-    original = K.step_block
+    ao = broadband_drive(n) - 1.5 + offset
+    compiled = {name: f for name, f in vars(K).items() if hasattr(f, "py_func")}
     if pure:
-        K.step_block = original.py_func
+        for name, f in compiled.items():
+            setattr(K, name, f.py_func)
     try:
         plant.run(ao[:block])  # compile / warm up
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for i in range(0, n, block):
             plant.run(ao[i:i + block])
-        return n / (time.perf_counter() - t)
+        return n / (time.perf_counter() - t), n / (time.process_time() - c)
     finally:
-        K.step_block = original
+        for name, f in compiled.items():
+            setattr(K, name, f)
 
 
 def main() -> None:
@@ -53,14 +63,37 @@ def main() -> None:
     args = ap.parse_args()
     config = fs.load_config()
     block = config["engine.block_size"]
-    compiled = samples_per_second(config, 4_000_000, block)
-    pure = samples_per_second(config, 20_000, block, pure=True)
+    compiled, compiled_cpu = samples_per_second(config, 1_000_000, block)
+    pure, pure_cpu = samples_per_second(config, 5_000, block, pure=True)
     fs_rate = config["daq.sample_rate"]
-    print("| plant step (full plant, PDMS contact, broadband drive) | samples/s | ratio |")
-    print("|---|---:|---:|")
-    print(f"| pure-Python reference (same step, interpreted) | {pure:,.0f} | 1 |")
-    print(f"| compiled (numba), freerun, one core | {compiled:,.0f} | {compiled / pure:,.0f}x |")
-    print(f"\ncompiled plant = {compiled / fs_rate:.0f}x real time at {fs_rate / 1e3:g} kS/s")
+    print("| plant step (full plant, PDMS contact, broadband drive) | samples/s (wall) | ratio "
+          "| samples/s (CPU) | ratio |")
+    print("|---|---:|---:|---:|---:|")
+    print(f"| pure-Python reference (same step, interpreted) | {pure:,.0f} | 1 | "
+          f"{pure_cpu:,.0f} | 1 |")
+    print(f"| compiled (numba), freerun, one core | {compiled:,.0f} | {compiled / pure:,.0f}x | "
+          f"{compiled_cpu:,.0f} | {compiled_cpu / pure_cpu:,.0f}x |")
+    print(f"\ncompiled plant = {compiled / fs_rate:.1f}x real time at {fs_rate / 1e3:g} kS/s "
+          f"(wall), {compiled_cpu / fs_rate:.1f}x per CPU second")
+
+    # the seed's idealisation (quasi-static, paraboloid: the lean _step_ideal loop), same
+    # comparison; the default above is the realistic bench (oscillator sub-steps, sphere, DMT)
+    from spmdaq.measure_config import load_measure_config
+
+    ideal = fs.config.parse_config(load_measure_config(
+        Path(fs.__file__).parent / "configs" / "seed_ideal.toml")[1])
+    r_compiled, r_compiled_cpu = samples_per_second(ideal, 4_000_000, block)
+    r_pure, r_pure_cpu = samples_per_second(ideal, 20_000, block, pure=True)
+    print("\n| seed-ideal plant (configs/seed_ideal.toml, PDMS contact) | samples/s (wall) | ratio "
+          "| samples/s (CPU) | ratio |")
+    print("|---|---:|---:|---:|---:|")
+    print(f"| pure-Python reference (same step, interpreted) | {r_pure:,.0f} | 1 | "
+          f"{r_pure_cpu:,.0f} | 1 |")
+    print(f"| compiled (numba), freerun, one core | {r_compiled:,.0f} | "
+          f"{r_compiled / r_pure:,.0f}x | {r_compiled_cpu:,.0f} | "
+          f"{r_compiled_cpu / r_pure_cpu:,.0f}x |")
+    print(f"compiled seed-ideal plant = {r_compiled / fs_rate:.1f}x real time at "
+          f"{fs_rate / 1e3:g} kS/s (wall), {r_compiled_cpu / fs_rate:.1f}x per CPU second")
 
     rt = config.replace(**{"daq.sample_rate": args.rate})
     n = int(args.realtime_seconds * args.rate)
@@ -77,6 +110,21 @@ def main() -> None:
     print(f"| {tm['overruns']} | {tm['tet_min'] * 1e6:.0f} us | {tm['tet_mean'] * 1e6:.0f} us | "
           f"{tm['tet_max'] * 1e6:.0f} us | {tm['tet_max'] / tm['block_period']:.3f} | "
           f"{wall / (n / args.rate):.4f} |")
+
+    # the realtime check moved here from tests/test_engine.py (no wall-clock asserts in CI):
+    # 2 s of sample time at the default 50 kS/s must run with zero overruns
+    with TargetProcess(config, clock="realtime", timeout=60) as target:
+        target.call("hold", block)  # compile outside the timed run
+        t = time.perf_counter()
+        out = target.call("hold", int(2 * fs_rate))
+        wall = time.perf_counter() - t
+    tm = out["timing"]
+    ok = tm["overruns"] == 0 and tm["tet_max"] < tm["block_period"]
+    print(f"\nrealtime check at {fs_rate / 1e3:g} kS/s, 2 s: {tm['overruns']} overruns, TET max "
+          f"{tm['tet_max'] / tm['block_period']:.3f} of the period, wall / sample time "
+          f"{wall / 2:.4f}: {'PASS' if ok else 'FAIL'}")
+    if not ok:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -157,7 +157,8 @@ def sweep(dev, site: str, emu, plan: list[Tone], amplitudes: list[float] | None,
     zscale = emu["piezo.z_sensor_nm_per_volt"] * 1e-9
     latency = dev.info.latency_samples
     dev.stage.move_to(site, timeout=60)
-    if not dev.stage.approach(normal_load, DEFAULTS["approach"]["max_travel"], timeout=60):
+    if not dev.stage.approach(normal_load / invols, DEFAULTS["approach"]["max_travel"],
+                              timeout=60):  # the stage stops on volts
         raise RuntimeError(f"approach on {site} did not reach the setpoint")
     contact, fc_samples = force_curve_contact(dev, site, emu, latency)
     n = len(plan)

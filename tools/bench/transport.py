@@ -8,7 +8,12 @@ this prints, in one run:
   baseline, and the ratio of the stream's bytes/s to it;
 - the round-trip latency of a STATUS request, p50 and p99.
 
-    python tools/bench/transport.py [--seconds 5] [--only tcp,serial,emu]
+The `nidaqmx` row is the `nidaqmx://` backend on `spmdaq emulate --nidaqmx-grpc` (NI's gRPC
+Device Server protocol over 127.0.0.1, float64 volts each way: 16 bytes per sample); its
+baseline is the TCP pump and its round trip is one NI call (a device attribute read), since
+its status() answers from the host.
+
+    python tools/bench/transport.py [--seconds 5] [--only tcp,serial,emu,nidaqmx]
 """
 
 from __future__ import annotations
@@ -147,18 +152,26 @@ def stream(url: str, seconds: float) -> tuple[float, int, int]:
 def status_rtt(url: str, n: int = 1000) -> tuple[float, float]:
     with spmdaq.open(url) as dev:
         times = []
+        ask = dev.status
+        if url.startswith("nidaqmx://"):  # one NiDAQmx gRPC round trip
+            ni_device = dev.backend._dev
+            ask = lambda: ni_device.product_type  # noqa: E731
         for _ in range(n):
             t = time.perf_counter()
-            dev.status()
+            ask()
             times.append(time.perf_counter() - t)
     return float(np.percentile(times, 50)), float(np.percentile(times, 99))
 
 
 def start_target(flag: str) -> tuple[str, subprocess.Popen]:
-    args = ["--serial"] if flag == "serial" else ["--tcp", "127.0.0.1:0"]
+    args = {"serial": ["--serial"], "nidaqmx": ["--nidaqmx-grpc", "127.0.0.1:0"]}.get(
+        flag, ["--tcp", "127.0.0.1:0"])
     proc = subprocess.Popen([sys.executable, "-m", "spmdaq", "emulate", *args, "--clock",
                              "freerun"], stdout=subprocess.PIPE, text=True)
-    return proc.stdout.readline().split()[1], proc
+    url = proc.stdout.readline().split()[1]
+    if flag == "nidaqmx":  # the stage endpoint is on the second line
+        url += "&can=" + proc.stdout.readline().split()[1]
+    return url, proc
 
 
 def main() -> None:
@@ -182,7 +195,8 @@ def main() -> None:
                 proc.terminate()
                 proc.wait(10)
         lost = captured - got
-        stream_bytes = rate * 4  # 2 bytes AO down + 2 bytes AI up per sample
+        # 2 bytes AO down + 2 bytes AI up per sample; NI's API moves float64 volts: 8 + 8
+        stream_bytes = rate * (16 if name == "nidaqmx" else 4)
         rows.append((name, rate, lost, raw, stream_bytes / raw, p50, p99))
     print("| transport | AO+AI stream (S/s) | lost samples | raw pump (MB/s) | "
           "stream bytes / raw | STATUS p50 | STATUS p99 |")

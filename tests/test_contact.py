@@ -1,0 +1,177 @@
+"""spmdaq.contact: Sneddon's geometry functions, the KWW material, and a conformance test over
+every registered tip shape x material model through the Lee-Radok estimator."""
+
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.signal
+
+from spmdaq.analysis.lee_radok import estimate_complex_compliance_periodic
+from spmdaq.contact import MATERIALS, TIP_SHAPES, geometry_function, material, pull_off_force
+from spmdaq.contact.geometry import sphere_contact_radius
+from spmdaq.contact.materials import kww_creep, kww_series
+
+R = 57e-9
+
+
+def test_sphere_matches_sneddon_parametric_law():
+    # Sneddon (1965): h = (a/2) ln((R+a)/(R-a)), f = ((a^2+R^2)/2) ln((R+a)/(R-a)) - aR,
+    # evaluated here directly in a, then looked up by h
+    a = np.array([0.01, 0.1, 0.3, 0.5, 0.7, 0.9]) * R
+    lg = np.log((R + a) / (R - a))
+    h = a / 2 * lg
+    f = (a**2 + R**2) / 2 * lg - a * R
+    g = geometry_function("sphere", tip_radius=R)
+    np.testing.assert_allclose(sphere_contact_radius(h, tip_radius=R), a, rtol=1e-9)
+    np.testing.assert_allclose(g(h), f, rtol=1e-9)
+    # a = R/2 by hand: h = (R/4) ln 3, f = R^2 (0.625 ln 3 - 0.5) = 0.186633 R^2
+    assert g(np.array([R / 4 * np.log(3.0)]))[0] == pytest.approx(0.1866325 * R**2, rel=1e-6)
+
+
+def test_sphere_tends_to_hertz_and_is_softer_deep():
+    g_s = geometry_function("sphere", tip_radius=R)
+    g_p = geometry_function("paraboloid", tip_radius=R)
+    h = np.array([1e-12, 1e-11])
+    np.testing.assert_allclose(g_s(h), 4 * np.sqrt(R) / 3 * h**1.5, rtol=1e-4)
+    assert g_s(np.array([30e-9]))[0] < 0.97 * g_p(np.array([30e-9]))[0]
+
+
+def test_cone_matches_sneddon():
+    # P = 2 E tan(alpha) h^2 / (pi (1 - nu^2)); alpha = 35 deg, h = 20 nm, E = 1 MPa, nu = 0.5
+    g = geometry_function("cone", tip_half_angle_deg=35.0)
+    p = 1e6 / (1 - 0.25) * g(np.array([20e-9]))[0]
+    assert p == pytest.approx(2 * 1e6 * np.tan(np.radians(35)) * 400e-18 / (np.pi * 0.75),
+                              rel=1e-12)
+    assert p == pytest.approx(2.3773e-10, rel=1e-4)  # by hand
+
+
+@pytest.mark.parametrize("tau,beta", [(5e-3, 0.5), (1e-3, 0.3), (2e-2, 0.8), (1e-4, 1.0)])
+def test_kww_realisation_within_0p1_percent(tau, beta):
+    p = dict(Jg=1.62e-6, Je=9.11e-6, tau=tau, beta=beta)
+    t = np.geomspace(1e-5, 100, 3000)
+    err = kww_series(**p).creep_compliance(t) / kww_creep(t, **p) - 1
+    assert np.abs(err).max() < 1e-3
+
+
+def test_kww_complex_compliance_against_fourier_integral():
+    # J*(w) = J(0) + integral_0^inf J'(t) exp(-j w t) dt, by adaptive quadrature (QAWO/QAWF)
+    jg, je, tau, beta = 1.62e-6, 9.11e-6, 5e-3, 0.5
+    m = material("kww")
+
+    def dj(t):
+        u = t / tau
+        return (je - jg) * beta / tau * u ** (beta - 1) * np.exp(-(u**beta))
+
+    for f in (3.0, 60.0, 900.0):
+        w = 2 * np.pi * f
+        cut = 2 * np.pi / w * 50
+        re = sum(scipy.integrate.quad(dj, lo, hi, weight="cos", wvar=w, limit=400)[0]
+                 for lo, hi in ((0, cut * 1e-6), (cut * 1e-6, cut)))
+        im = sum(scipy.integrate.quad(dj, lo, hi, weight="sin", wvar=w, limit=400)[0]
+                 for lo, hi in ((0, cut * 1e-6), (cut * 1e-6, cut)))
+        re += scipy.integrate.quad(dj, cut, np.inf, weight="cos", wvar=w)[0]
+        im += scipy.integrate.quad(dj, cut, np.inf, weight="sin", wvar=w)[0]
+        ref = jg + re - 1j * im
+        got = m.complex(np.array([w]), Jg=jg, Je=je, tau=tau, beta=beta)[0]
+        assert abs(got / ref - 1) < 2e-3, (f, got, ref)
+
+
+def test_pull_off_force_is_the_dip_below_the_free_baseline():
+    rng = np.random.default_rng(1)
+    k, f_ad = 0.065, 0.5e-9
+    d = np.concatenate([np.linspace(10e-9, -f_ad / k, 400), np.zeros(400)])
+    d += rng.normal(0, 0.05e-9, d.size)
+    assert pull_off_force(d, k) == pytest.approx(f_ad, rel=0.05)
+    assert pull_off_force(np.concatenate([np.linspace(10e-9, 0, 400), np.zeros(400)])
+                          + rng.normal(0, 0.05e-9, 800), k) < 0.05e-9
+
+
+MATERIAL_PARAMS = {
+    "prony": dict(J0=9.11e-6, Ji=[-2.08e-6, -1.53e-6, -1.51e-6, -2.37e-6],
+                  tau_i=[25.28e-3, 2.90e-3, 0.47e-3, 0.05e-3]),
+    "kww": dict(Jg=1.62e-6, Je=9.11e-6, tau=3e-3, beta=0.5),
+}
+TIP_PARAMS = {"paraboloid": dict(tip_radius=R), "sphere": dict(tip_radius=R),
+              "cone": dict(tip_half_angle_deg=35.0)}
+
+
+def _periodic_indentation(series, geom, force, fs, h0):
+    """h(t) of the creep-form law f(h) = (1 - nu^2) int J(t-s) dP(s), by the exact recursion
+    of each Prony state for a piecewise-linear load, over a periodic steady state; then
+    f^-1 by bisection on a fine table. Independent of the FFT estimator."""
+    nu = 0.5
+    dp = np.diff(force, prepend=force[-1])
+    dt = 1.0 / fs
+    q = series.J0 * (force - force.mean())
+    for ji, tau in zip(series.Ji, series.tau_i, strict=True):
+        a = np.exp(-dt / tau)
+        b = tau / dt * (1 - a)  # exact for a load ramp over the step
+        xs, zf = scipy.signal.lfilter([b], [1.0, -a], dp, zi=[0.0])
+        xs, _ = scipy.signal.lfilter([b], [1.0, -a], dp, zi=zf)  # periodic steady state
+        q = q + ji * (xs - xs.mean())
+    target = geom(np.array([h0]))[0] + (1 - nu**2) * q
+    table_h = np.linspace(0.0, 3 * h0, 400001)
+    table_f = geom(table_h)
+    return np.interp(target, table_f, table_h)
+
+
+@pytest.mark.parametrize("tip", sorted(TIP_SHAPES))
+@pytest.mark.parametrize("kind", sorted(MATERIALS))
+def test_conformance_tip_x_material(tip, kind):
+    """Every registered tip x material: the spec's J*(w) limits match J(0) and J(inf), its
+    Prony realisation matches its J(t), and J*(w) comes back through the estimator from a
+    time-domain simulation of the creep-form contact law with that tip."""
+    m = material(kind)
+    p = MATERIAL_PARAMS[kind]
+    series = m.series(**p)
+    t = np.geomspace(1e-5, 100, 500)
+    np.testing.assert_allclose(series.creep_compliance(t), m.creep(t, **p), rtol=1e-3)
+    assert m.complex(np.array([1e-6]), **p)[0].real == pytest.approx(
+        m.creep(np.array([1e4]), **p)[0], rel=1e-3)
+    assert m.complex(np.array([1e12]), **p)[0].real == pytest.approx(
+        m.creep(np.array([0.0]), **p)[0], rel=1e-3)
+    geom = geometry_function(tip, **TIP_PARAMS[tip])
+    fs, period = 200e3, 40000  # 0.2 s periods, fine steps: the ramp-invariant steps are exact
+    rng = np.random.default_rng(7)
+    spec = np.zeros(period // 2 + 1, complex)
+    band = slice(1, 1001)  # 5 Hz .. 5 kHz
+    spec[band] = np.exp(2j * np.pi * rng.random(1000))
+    force = 1e-9 + 0.02e-9 * np.fft.irfft(spec, period) / np.fft.irfft(spec, period).std()
+    force = np.tile(force, 2)
+    h = _periodic_indentation(series, geom, force, fs, 20e-9)
+    est = estimate_complex_compliance_periodic(force, h, fs, period, 1.0, 0.5,
+                                               band=(5.0, 4000.0), geometry=geom)
+    truth = m.complex(2 * np.pi * est.freq_hz, **p)
+    # small-signal linearisation of f(h) about the mean: second-order error ~ (dh/h)^2
+    assert np.median(np.abs(est.J / truth - 1)) < 0.01
+    assert np.abs(est.J / truth - 1).max() < 0.03
+
+
+@pytest.mark.parametrize("dwell, late_nm", [(0.0, (5.0, 15.0)), (0.2, (-1.0, 1.0))])
+def test_force_curve_dwell_lets_the_viscoelastic_surface_recover(dwell, late_nm):
+    """k 0.2 N/m, 35 deg cone, ~150 nm deep in the seed's PDMS (realistic bench): after the
+    pull-off the surface recovers with the material's retardation times, so an extension
+    that starts at once touches a still-depressed surface ~8 nm late (the analysis then
+    under-reads the static indentation, ~10 % in J(t)); a dwell at the retracted end lets it
+    recover. Truth: the undisturbed surface is where the tip touches at 0 V (simulate)."""
+    from pathlib import Path
+
+    import firmware_sim as fs
+    from spmdaq.calibration import extension_start, force_curve_waveform, snap_in_contact
+
+    cfg = fs.load_config(Path(fs.__file__).parent / "configs" / "realistic.toml").replace(
+        **{"cantilever.spring_constant": 0.2, "cantilever.free_resonance_hz": 15e3,
+           "cantilever.quality_factor": 30.0, "cantilever.tip_shape": "cone",
+           "cantilever.tip_half_angle_deg": 35.0})
+    ao = force_curve_waveform(50e3, retract_volts=4.0, duration=0.4, overshoot_volts=1.0,
+                              dwell=dwell)
+    pre = np.concatenate([np.linspace(0, 3.7, 10_000), np.full(20_000, 3.7)])
+    r = fs.simulate(cfg, np.concatenate([pre, 3.7 + ao]), site="pdms")
+    a, b = pre.size + extension_start(ao), pre.size + int(np.argmax(ao))
+    z = np.asarray(r.z_piezo[a:b])
+    d = np.asarray(r.deflection[a:b]) * cfg["cantilever.invols_nm_per_volt"] * 1e-9
+    assert r.indentation[pre.size - 1] > 120e-9  # deep, as under a 10 nm setpoint
+    touch = z[int(np.argmax(r.indentation[a:b] > 0))]
+    got = snap_in_contact(z, d, cfg["samples.pdms.adhesion_force"] / 0.2)
+    assert got is not None and abs(got[0] - touch) < 0.5e-9
+    assert late_nm[0] < got[0] * 1e9 < late_nm[1]

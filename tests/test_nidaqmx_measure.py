@@ -1,0 +1,131 @@
+"""`spmdaq measure --device nidaqmx://...` (and one finite run through `spmdaq.open`) on the
+emulated NI device against the TCP target.
+
+Both targets run as their own processes from the same configuration; the measurement runs with
+the same seed over each. The independent reference is the TCP run (the spmdaq wire protocol,
+another transport and target front end over the same plant): the same captures to within one
+converter code, hence the same MIIC errors and the same J(t), whose error against the Prony
+table is then the TCP run's.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("nidaqmx")
+
+import spmdaq  # noqa: E402
+from spmdaq.record import open_record  # noqa: E402
+from tests.conftest import emulate  # noqa: E402
+
+SHORT = """
+[excitation]
+duration = 0.5
+[calibration]
+thermal_duration = 2.0
+[miic]
+max_iterations = 3
+target_error = 0.02
+"""
+J0, JI, TAU = 9.11e-6, [-2.08e-6, -1.53e-6, -1.51e-6, -2.37e-6], [25.28e-3, 2.90e-3, 0.47e-3,
+                                                                  0.05e-3]
+LSB = 20.0 / 65536
+
+
+def start_measure(tmp_path, name: str, url: str, config: str) -> subprocess.Popen:
+    cfg = tmp_path / f"{name}.toml"
+    cfg.write_text(config)
+    return subprocess.Popen([sys.executable, "-m", "spmdaq", "measure", "--device", url,
+                             "--config", str(cfg), "--out", str(tmp_path / f"{name}.h5"),
+                             "--json", str(tmp_path / f"{name}.json"), "--seed", "0"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def finish(tmp_path, name: str, proc: subprocess.Popen) -> tuple[dict, object]:
+    try:
+        _, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-3000:]
+    result = json.loads((tmp_path / f"{name}.json").read_text())
+    return result, open_record(result["record"])
+
+
+def creep(t: np.ndarray) -> np.ndarray:
+    return J0 + (np.asarray(JI) * np.exp(-t[:, None] / np.asarray(TAU))).sum(1)
+
+
+def compare_finite(ni_url: str, tcp_url: str) -> None:
+    """One finite AO+AI run on each target after reset(0): the same codes, the same latency
+    (measured by the nidaqmx backend, known by the spmdaq firmware)."""
+    t = np.arange(30_000) / 50e3
+    ao = 0.3 * np.sin(2 * np.pi * 230 * t) * np.minimum(t / 0.01, 1.0)
+    caps = []
+    for url in (ni_url, tcp_url):
+        with spmdaq.open(url) as dev:
+            dev.reset(0)
+            caps.append((dev.info.latency_samples,
+                         dev.acquire(ao, sample_rate=50e3, ai_channels=("deflection",
+                                                                        "zsensor"))))
+    (lat_ni, ni), (lat_tcp, tcp) = caps
+    # the firmware reports its converter pipeline; the nidaqmx probe measures the whole AO->AI
+    # delay, which on the default bench includes the AI anti-alias filter's delay (one sample)
+    assert lat_tcp <= lat_ni <= lat_tcp + 1
+    assert ni.complete and tcp.complete and ni.codes.shape == tcp.codes.shape
+    assert np.abs(ni.codes.astype(int) - tcp.codes.astype(int)).max() <= 1  # one code
+
+
+def run_both(tmp_path, config: str):
+    """Both targets and both measurements at once (one per core)."""
+    with emulate("--nidaqmx-grpc", "127.0.0.1:0", "--clock", "freerun") as (ni_url, proc), \
+            emulate("--tcp", "127.0.0.1:0", "--clock", "freerun") as (tcp_url, _):
+        stage = proc.stdout.readline().split()[1]
+        compare_finite(ni_url, tcp_url)
+        ni = start_measure(tmp_path, "ni", f"{ni_url}&can={stage}", config)
+        tcp = start_measure(tmp_path, "tcp", tcp_url, config)
+        return finish(tmp_path, "ni", ni), finish(tmp_path, "tcp", tcp)
+
+
+def creep_error(result: dict) -> float:
+    t = np.array(result["creep"]["t"])
+    return float(np.abs(np.array(result["creep"]["J"]) / creep(t) - 1).max())
+
+
+def check_same(ni, tcp) -> None:
+    """Same captures (to one code), so the same MIIC errors and the same J(t)."""
+    (r_ni, rec_ni), (r_tcp, rec_tcp) = ni, tcp
+    for site in ("pdms", "sapphire"):
+        for chan in ("ao", "deflection", "zsensor"):
+            a = np.asarray(rec_ni[f"capture/{site}"][chan])
+            b = np.asarray(rec_tcp[f"capture/{site}"][chan])
+            assert a.shape == b.shape and len(a) > 0
+            assert np.abs(a - b).max() <= LSB * 1.001, f"{site}/{chan} differ by > 1 code"
+    np.testing.assert_allclose(r_ni["miic"]["rms_error"], r_tcp["miic"]["rms_error"],
+                               rtol=1e-6)
+    np.testing.assert_allclose(r_ni["creep"]["J"], r_tcp["creep"]["J"], rtol=1e-6)
+    assert creep_error(r_ni) == pytest.approx(creep_error(r_tcp), rel=1e-6, abs=1e-9)
+
+
+def test_measure_over_nidaqmx_matches_tcp_short_record(tmp_path):
+    ni, tcp = run_both(tmp_path, SHORT)
+    errors = ni[0]["miic"]["rms_error"]
+    assert len(errors) >= 2 and errors[-1] < 0.5 * errors[0]  # MIIC learned over nidaqmx
+    check_same(ni, tcp)
+
+
+@pytest.mark.soak
+def test_measure_over_nidaqmx_matches_tcp_seed_defaults(tmp_path):
+    """The seed's full record (6 s x 3 copies, 30 s thermal): about 2 x 60 s. MIIC converges
+    as over TCP and J(t) is the TCP run's (so within whatever bound tests/test_measure.py
+    holds the spmdaq-protocol path to against the Prony table)."""
+    ni, tcp = run_both(tmp_path, "")
+    check_same(ni, tcp)
+    assert ni[0]["miic"]["converged"] == tcp[0]["miic"]["converged"] is True
+    assert ni[0]["miic"]["rms_error"][-1] <= 0.01
