@@ -51,7 +51,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "force_curve_retract_volts": 4.0,
         "force_curve_overshoot_volts": 1.0,  # extend past 0 V: hysteresis shortens the return
         "force_curve_duration": 0.4,  # s for the whole retract-and-extend curve
-        "force_curve_dwell": 0.2,  # s held retracted before the extension (surface recovery)
+        "force_curve_dwell": 0.0,  # s held retracted before the extension (surface recovery)
         "resonance_hz": 10000.0,  # Hz, free resonance, used when skipped (else thermal fit)
         "quality_factor": 20.0,  # free Q, used when skipped (else thermal fit)
         "z_sensor_uncertainty": 0.01,  # relative standard uncertainty of the z-sensor scale

@@ -354,8 +354,17 @@ class Session:
     def status(self) -> dict:
         return parse_status(self.ok(STATUS))
 
-    def reset(self, seed: int) -> None:
-        assert self.ok(RESET, struct.pack("<Q", seed)) == b""
+    def reset(self, seed: int, timeout: float = 30.0) -> None:
+        """RESET; BUSY means "not accepted now; retry" (section 9), e.g. while the stage still
+        retracts after a deflection abort, so retry it for a bounded time."""
+        deadline = time.monotonic() + timeout
+        while True:
+            f = self.request(RESET, struct.pack("<Q", seed))
+            if f.mtype == ERROR and parse_error(f).code == BUSY and time.monotonic() < deadline:
+                time.sleep(0.05)
+                continue
+            assert f.mtype == RESET | REPLY and f.payload == b"", parse_error(f)
+            return
 
     def configure(self, rate: float, block: int, mask: int, ao_range: int = 0,
                   ai_range: int = 0) -> tuple:

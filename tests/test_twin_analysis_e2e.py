@@ -102,7 +102,10 @@ SOAK_CASES = {
                                                         beta=0.5), 0.02),
     "stiff_cantilever_cone": ('[cantilever]\nspring_constant = 0.2\nfree_resonance_hz = 15000.0\n'
                               'quality_factor = 30.0\ntip_shape = "cone"\n'
-                              'tip_half_angle_deg = 35.0\n',
+                              'tip_half_angle_deg = 35.0\n'
+                              # the deep cone indent needs the surface to recover before the
+                              # re-approach (docs/analysis.md, contact points)
+                              '[calibration]\nforce_curve_dwell = 0.2\n',
                               lambda t: prony_truth(t, **SEED), 0.03),
     "sample_scanner_paraboloid": ('[piezo]\nactuates = "sample"\n[cantilever]\n'
                                   'tip_shape = "paraboloid"\nfree_resonance_hz = 8000.0\n'

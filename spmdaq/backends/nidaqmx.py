@@ -75,11 +75,7 @@ QUERY_KEYS = ("grpc", "ao", "deflection", "zsensor", "can")
 BITS = 16
 AI_BUFFER = 1 << 20  # samples per channel of the host-side AI buffer (continuous runs)
 MAX_RUN = 1 << 24
-# Hz at which the latency is measured (clamped into the card's range). A converter pipeline's
-# latency is counted in samples; at the lowest rate the analog front end's own delay (the AI
-# anti-alias filter's group delay, the piezo's t^2 onset) stays well below one sample, so the
-# first answering sample is the pipeline's, not one sample later.
-LATENCY_RATE = 10e3
+LATENCY_RATE = 50e3  # Hz at which the latency is measured (clamped into the card's range)
 WRITE_CHUNK = 1 << 18  # AO samples per write call (2 MB of float64, under gRPC's 4 MB)
 READ_TIMEOUT = 0.25  # s per read call of the reader thread
 ERR_OVERWRITTEN = -200279  # continuous AI read too late: samples overwritten
