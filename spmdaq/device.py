@@ -177,9 +177,23 @@ class Device:
     def status(self) -> RunStatus:
         return self.backend.status()
 
-    def reset(self, seed: int = 0) -> None:
-        """Reset the target (stops any run, counter to 0, plant reseeded with `seed`)."""
-        self.backend.reset(seed)
+    def reset(self, seed: int = 0, *, busy_timeout: float = 30.0) -> None:
+        """Reset the target (stops any run, counter to 0, plant reseeded with `seed`).
+
+        A target busy with a stage motion (e.g. its retract after a deflection abort) answers
+        BUSY, which the protocol says to retry: retried for up to `busy_timeout` s.
+        """
+        from spmdaq.protocol.errors import BusyError
+
+        deadline = time.monotonic() + busy_timeout
+        while True:
+            try:
+                self.backend.reset(seed)
+                break
+            except BusyError:
+                if time.monotonic() >= deadline:
+                    raise
+                time.sleep(0.05)
         self._limits = self.backend.set_limits(self._limits)
 
     @property

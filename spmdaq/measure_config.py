@@ -55,7 +55,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "resonance_hz": 10000.0,  # Hz, free resonance, used when skipped (else thermal fit)
         "quality_factor": 20.0,  # free Q, used when skipped (else thermal fit)
         "z_sensor_uncertainty": 0.01,  # relative standard uncertainty of the z-sensor scale
-        "ai_filter_hz": 0.0,  # Hz, the AI anti-alias filter (4th-order Butterworth; 0 = none)
+        "ai_filter_hz": 20e3,  # Hz, the DAQ's AI anti-alias filter (4th-order Butterworth, the
+        # default bench's; 0 = none): a fact of the DAQ card, from its data sheet
     },
     "approach": {
         "max_travel": 25e-6,  # m of coarse z travel
