@@ -146,6 +146,7 @@ class Engine:
 
     def __init__(self, config: Config, clock: str | None = None, seed: int | None = None):
         self.config = config
+        self.power_up_config = config  # what a power cycle (reset) returns to
         self.clock_name = clock or config["engine.clock"]
         self.block_size = config["engine.block_size"]
         self.sample_rate = config["daq.sample_rate"]
@@ -159,7 +160,15 @@ class Engine:
         return self.plant.samples
 
     def reset(self, seed: int) -> None:
-        """Power-cycle the plant: rest state, stage at its start position, noise reseeded."""
+        """Power-cycle the plant: rest state, stage at its start position, noise reseeded.
+
+        The sample clock returns to its power-up rate (`daq.sample_rate` of the configuration):
+        a rate set by an earlier task (e.g. a host's latency probe at another rate) never
+        survives a reset, so the same reset + configure sequence gives the same samples
+        whatever ran before it. The next CONFIGURE sets the task's rate as usual.
+        """
+        self.config = self.power_up_config
+        self.sample_rate = self.config["daq.sample_rate"]
         self.plant = Plant(self.config, seed=seed)
         self.hold_volts = 0.0
         self.timing = TimingStats(block_period=self.block_size / self.sample_rate)

@@ -77,7 +77,9 @@ class ThermalFit:
     oscillator part, m^2 (analytic area A pi Q / (2 f0^3)); correction: the factor applied;
     temperature: K; freq_hz, psd: the fitted band of the one-sided Welch PSD (Hz, m^2/Hz);
     model_psd: the fitted model on freq_hz, m^2/Hz; band: (f_lo, f_hi) in Hz;
-    n_averages: Welch segments averaged; segment_length: samples per segment.
+    n_averages: Welch segments averaged; segment_length: samples per segment;
+    filter_gain: |H(f)|^2 of the AI anti-alias filter on freq_hz that multiplies the
+    oscillator term of the model (None: no filter). psd and model_psd are as read (filtered).
     """
 
     spring_constant: float
@@ -93,6 +95,7 @@ class ThermalFit:
     band: tuple[float, float]
     n_averages: int
     segment_length: int
+    filter_gain: np.ndarray | None = None
 
     @property
     def amplitude(self) -> float:
@@ -156,8 +159,11 @@ def _peak_start(freq: np.ndarray, psd: np.ndarray) -> tuple[float, float, float]
 
 
 def _fit_sho(freq: np.ndarray, psd: np.ndarray, f0: float, q: float, floor: float,
-             *, whittle: bool = True) -> tuple[float, float, float, float]:
-    """Fit (A, f0, Q, B) of `sho_psd` to psd on freq.
+             *, whittle: bool = True,
+             gain: np.ndarray | None = None) -> tuple[float, float, float, float]:
+    """Fit (A, f0, Q, B) of `sho_psd` to psd on freq; with `gain` (|H(f)|^2 of an AI
+    filter) the model is gain x oscillator + B: the filter shapes the lever's motion, not
+    the white floor the converter and sensor add after it.
 
     Stage 1: least squares on log(model) - log(psd) (equal weight to peak and wings; robust
     from rough starts). Stage 2 (whittle=True): the Whittle maximum-likelihood estimate for
@@ -171,11 +177,12 @@ def _fit_sho(freq: np.ndarray, psd: np.ndarray, f0: float, q: float, floor: floa
     # parameters: log(P0/scale) with P0 = A / f0^4 the DC level (~ peak / Q^2), log f0,
     # log Q, B/scale
     x0 = np.array([np.log(1.0 / q**2), np.log(f0), np.log(q), floor / scale])
+    g = np.ones_like(freq) if gain is None else np.asarray(gain, dtype=np.float64)
 
     def model(x: np.ndarray) -> np.ndarray:
         p0, fr, qq, b = np.exp(x[0]), np.exp(x[1]), np.exp(x[2]), x[3]
         u = freq / fr
-        return p0 / ((1.0 - u * u) ** 2 + (u / qq) ** 2) + b
+        return g * p0 / ((1.0 - u * u) ** 2 + (u / qq) ** 2) + b
 
     lower = [-np.inf, np.log(freq[0]) - 1.0, np.log(0.3), 0.0]
     upper = [np.inf, np.log(freq[-1]) + 1.0, np.log(1e6), np.inf]
@@ -201,7 +208,8 @@ def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, tempera
                             *, correction: float = 1.0,
                             band: tuple[float, float] | None = None,
                             segment_length: int | None = None,
-                            ai_filter_hz: float = 0.0) -> ThermalFit:
+                            ai_filter_hz: float = 0.0,
+                            ai_filter_order: int = AI_FILTER_ORDER) -> ThermalFit:
     """Spring constant (N/m) from the thermal motion of the free cantilever.
 
     deflection_m: deflection record in m (sensor volts x invols), tip out of contact;
@@ -211,9 +219,13 @@ def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, tempera
     beam read by an optical lever calibrated by a force curve);
     band: (f_lo, f_hi) Hz of the fit, default `default_thermal_band` around the PSD peak;
     segment_length: Welch segment in samples (Hann, half overlap), default bins of ~12 Hz;
-    ai_filter_hz: corner (Hz) of the AI chain's anti-alias filter, a 4th-order Butterworth
-    (0: none); the PSD is divided by its |H(f)|^2 = 1 / (1 + (f/fc)^8) before the fit, so
-    a resonance near the corner is not under-read (k over-read).
+    ai_filter_hz, ai_filter_order: corner (Hz) and order of the AI chain's anti-alias filter,
+    a Butterworth (corner 0: none; the device advertises both); the oscillator term of the
+    fitted model is multiplied by its |H(f)|^2 = 1 / (1 + (f/fc)^(2 order)) (the white floor
+    of the sensor and converter, added after the filter, is not), so a resonance near the
+    corner is not under-read (k over-read). (Dividing the PSD by |H|^2 instead amplifies that
+    floor by 1 + (f/fc)^8 over the fit band: k read 1-1.5 % and Q 7-10 % high for 10-15 kHz
+    levers behind a 20 kHz filter on the twin.)
     """
     x = np.asarray(deflection_m, dtype=np.float64)
     if x.ndim != 1 or x.size < 256:
@@ -237,10 +249,13 @@ def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, tempera
 
     freq, psd = scipy.signal.welch(x, fs=fs, window="hann", nperseg=nper, noverlap=noverlap,
                                    detrend="constant", scaling="density")
+    gain = None
     if ai_filter_hz and ai_filter_hz > 0:
-        psd = psd * (1.0 + (freq / float(ai_filter_hz)) ** (2 * AI_FILTER_ORDER))
+        if int(ai_filter_order) < 1:
+            raise ValueError(f"ai_filter_order must be >= 1, got {ai_filter_order!r}")
+        gain = 1.0 / (1.0 + (freq / float(ai_filter_hz)) ** (2 * int(ai_filter_order)))
     n_avg = 1 + (x.size - nper) // (nper - noverlap)
-    f_peak, q0, floor0 = _peak_start(freq, psd)
+    f_peak, q0, floor0 = _peak_start(freq, psd if gain is None else psd / gain)
     if band is None:
         band = default_thermal_band(f_peak, fs)
     f_lo, f_hi = float(band[0]), float(band[1])
@@ -252,16 +267,18 @@ def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, tempera
     if not f_lo < f_peak < f_hi:
         f_peak = float(freq[sel][np.argmax(psd[sel])])
     fb, pb = freq[sel], psd[sel]
+    gb = None if gain is None else gain[sel]
     if np.any(pb <= 0):
         raise ValueError("the PSD has empty bins in the band (quantised to silence?)")
-    amp, f0, q, white = _fit_sho(fb, pb, f_peak, q0, floor0)
+    amp, f0, q, white = _fit_sho(fb, pb, f_peak, q0, floor0, gain=gb)
     mean_square = sho_mean_square(amp, f0, q)
     k = float(correction) * BOLTZMANN * float(temperature) / mean_square
     return ThermalFit(
         spring_constant=k, resonance_hz=f0, quality_factor=q, white_noise_psd=white,
         mean_square=mean_square, correction=float(correction), temperature=float(temperature),
-        freq_hz=fb, psd=pb, model_psd=sho_psd(fb, amp, f0, q, white), band=(f_lo, f_hi),
-        n_averages=int(n_avg), segment_length=nper,
+        freq_hz=fb, psd=pb,
+        model_psd=sho_psd(fb, amp, f0, q) * (1.0 if gb is None else gb) + white,
+        band=(f_lo, f_hi), n_averages=int(n_avg), segment_length=nper, filter_gain=gb,
     )
 
 
@@ -358,7 +375,7 @@ def extension_start(ao: ArrayLike, *, latency_samples: int = 0) -> int:
 CONTACT_MODELS: dict[str, float | None] = {"linear": 1.0, "hertz": 1.5, "power": None}
 
 #: Fraction of the z range at its low end taken as the first baseline guess.
-BASELINE_GUESS_FRACTION = 0.25
+BASELINE_GUESS_FRACTION = 0.1
 
 #: Grid points of the contact-z profile before the bounded refinement.
 PROFILE_GRID = 400
@@ -392,6 +409,7 @@ class ContactFit:
     n_points: int
     fit_range: tuple[float, float]
     model_rms: dict[str, float]
+    snap_step: float = 0.0  # fitted downward step at the contact (contact_point(snap=True))
 
     def baseline(self, z_m: ArrayLike) -> np.ndarray:
         """Baseline deflection at z (m), in the deflection unit of the fit."""
@@ -421,44 +439,60 @@ def _onset_model(z: np.ndarray, d: np.ndarray, zc: float, n: float, a: float,
     return a * np.where(x > 0, np.abs(x) ** n, 0.0)
 
 
-def _onset_rss(z: np.ndarray, d: np.ndarray, zc: float, n: float,
-               corrected: bool) -> tuple[float, float]:
-    """RSS and least-squares coefficient a of d = a max(x, 0)^n for a given contact z."""
+def _onset_lsq(z: np.ndarray, d: np.ndarray, zc: float, n: float, corrected: bool,
+               step: bool = False) -> tuple[float, float, float]:
+    """RSS, coefficient a and step c of d = a max(x, 0)^n - c [x > 0] for a given contact z
+    (c = 0 unless step; with step, c >= 0 and a > 0 or the plain fit)."""
     x = z - zc - d if corrected else z - zc
     g = np.where(x > 0, np.abs(x) ** n, 0.0)
+    if step:
+        m = np.column_stack([g, -(x > 0).astype(np.float64)])
+        sol = np.linalg.lstsq(m, d, rcond=None)[0]
+        if sol[0] > 0 and sol[1] > 0:
+            r = d - m @ sol
+            return float(r @ r), float(sol[0]), float(sol[1])
     gg = float(g @ g)
     a = float(g @ d) / gg if gg > 0 else 0.0
     r = d - a * g
-    return float(r @ r), a
+    return float(r @ r), a, 0.0
+
+
+def _onset_rss(z: np.ndarray, d: np.ndarray, zc: float, n: float,
+               corrected: bool, step: bool = False) -> tuple[float, float]:
+    """RSS and least-squares coefficient a of d = a max(x, 0)^n for a given contact z (with
+    step: minus a fitted step c >= 0 at the contact, `_onset_lsq`)."""
+    r, a, _ = _onset_lsq(z, d, zc, n, corrected, step)
+    return r, a
 
 
 def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: bool,
-               zc_lo: float, zc_hi: float) -> tuple[float, float, float, float]:
+               zc_lo: float, zc_hi: float,
+               snap_step: bool = False) -> tuple[float, float, float, float]:
     """(contact z, exponent, coefficient, rss): a grid profile of the RSS over contact z
     (and exponent when None), then a bounded refinement."""
     grid = np.linspace(zc_lo, zc_hi, PROFILE_GRID)
     step = grid[1] - grid[0]
     if exponent is not None:
-        rss = np.array([_onset_rss(z, d, g, exponent, corrected)[0] for g in grid])
+        rss = np.array([_onset_rss(z, d, g, exponent, corrected, snap_step)[0] for g in grid])
         i = int(np.argmin(rss))
         lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, PROFILE_GRID - 1)]
         opt = scipy.optimize.minimize_scalar(
-            lambda q: _onset_rss(z, d, q, exponent, corrected)[0], bounds=(lo, hi),
+            lambda q: _onset_rss(z, d, q, exponent, corrected, snap_step)[0], bounds=(lo, hi),
             method="bounded", options={"xatol": 1e-6 * step})
         zc = float(opt.x) if opt.fun <= rss[i] else float(grid[i])
-        r, a = _onset_rss(z, d, zc, exponent, corrected)
+        r, a = _onset_rss(z, d, zc, exponent, corrected, snap_step)
         return zc, float(exponent), a, r
     coarse = grid[::8]
     best = (np.inf, 0.0, 0.0)
     for n in np.arange(POWER_EXPONENT_BOUNDS[0], POWER_EXPONENT_BOUNDS[1] + 1e-9, 0.1):
         for g in coarse:
-            r = _onset_rss(z, d, g, n, corrected)[0]
+            r = _onset_rss(z, d, g, n, corrected, snap_step)[0]
             if r < best[0]:
                 best = (r, g, n)
     span = zc_hi - zc_lo
 
     def cost(p: np.ndarray) -> float:
-        return _onset_rss(z, d, zc_lo + p[0] * span, p[1], corrected)[0]
+        return _onset_rss(z, d, zc_lo + p[0] * span, p[1], corrected, snap_step)[0]
 
     opt = scipy.optimize.minimize(
         cost, [(best[1] - zc_lo) / span, best[2]], method="Nelder-Mead",
@@ -466,7 +500,7 @@ def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: 
         options={"xatol": 1e-7, "fatol": 1e-9 * best[0], "maxiter": 2000})
     p = opt.x if opt.fun <= best[0] else np.array([(best[1] - zc_lo) / span, best[2]])
     zc, n = zc_lo + float(p[0]) * span, float(p[1])
-    r, a = _onset_rss(z, d, zc, n, corrected)
+    r, a = _onset_rss(z, d, zc, n, corrected, snap_step)
     return zc, n, a, r
 
 
@@ -482,7 +516,7 @@ def _baseline_fit(z: np.ndarray, d: np.ndarray, slope: bool) -> tuple[float, flo
 
 
 def _contact_core(z: np.ndarray, d: np.ndarray, model: str, baseline_slope: bool,
-                  fit_fraction: float, corrected: bool) -> ContactFit:
+                  fit_fraction: float, corrected: bool, step: bool = False) -> ContactFit:
     order = np.argsort(z, kind="stable")
     z, d = z[order], d[order]
     z_span = z[-1] - z[0]
@@ -513,23 +547,32 @@ def _contact_core(z: np.ndarray, d: np.ndarray, model: str, baseline_slope: bool
         fits = {}
         for name in names:
             corr = corrected and name != "linear"
-            fits[name] = _fit_onset(zw, dw, CONTACT_MODELS[name], corr, z_lo, z_rough)
+            fits[name] = _fit_onset(zw, dw, CONTACT_MODELS[name], corr, z_lo, z_rough,
+                                    step and name != "linear")
         # compare models on the contact side only, where they differ (same points for all)
         z_cmp = min(f[0] for f in fits.values())
         cmp_sel = zw >= z_cmp
         model_rms = {}
         for name, (c, n, a, _) in fits.items():
             corr = corrected and name != "linear"
-            resid = dw[cmp_sel] - _onset_model(zw[cmp_sel], dw[cmp_sel], c, n, a, corr)
+            c_step = _onset_lsq(zw, dw, c, n, corr, step and name != "linear")[2]
+            resid = dw[cmp_sel] - _onset_model(zw[cmp_sel], dw[cmp_sel], c, n, a, corr) \
+                + c_step * (zw[cmp_sel] - c - (dw[cmp_sel] if corr else 0.0) > 0)
             model_rms[name] = float(np.sqrt(np.mean(resid**2)))
         chosen = min(model_rms, key=model_rms.__getitem__)
         zc, n, a, rss = fits[chosen]
+        snap_step = _onset_lsq(zw, dw, zc, n, corrected and chosen != "linear",
+                               step and chosen != "linear")[2]
         margin = max(0.5 * (z_top - zc), 3 * z_span / z.size)
+        # a slow onset (cone: d ~ x^2) puts z_top far past the contact: keep at least the
+        # first half of the free approach for the baseline
+        margin = min(margin, 0.5 * max(zc - z[0], 0.0))
         base_sel = z <= zc - margin
     return ContactFit(
         contact_z=float(zc), model=chosen, exponent=float(n), coefficient=float(a),
         baseline_offset=b0, baseline_slope=b1, residual_rms=float(np.sqrt(rss / zw.size)),
         n_points=int(zw.size), fit_range=(float(z_lo), float(z_top)), model_rms=model_rms,
+        snap_step=float(snap_step),
     )
 
 
@@ -546,13 +589,14 @@ def _check_curve(z_m: ArrayLike, deflection: ArrayLike) -> tuple[np.ndarray, np.
 
 
 def contact_point(z_m: ArrayLike, deflection_m: ArrayLike, *, model: str = "hertz",
-                  baseline_slope: bool = False, fit_fraction: float = 0.3) -> ContactFit:
+                  baseline_slope: bool = False, fit_fraction: float = 0.3,
+                  snap: bool = False) -> ContactFit:
     """Contact z of an extension (approach) curve.
 
     z_m: piezo displacement in m measured by the z sensor, increasing towards the sample;
     deflection_m: cantilever deflection in m (AI volts x invols), same length. Only the
     extension half: the points are taken as a (z, d) scatter, sorted by z; at least the
-    lowest quarter of the z range must be out of contact (the first baseline guess).
+    lowest tenth of the z range must be out of contact (the first baseline guess).
 
     Baseline: offset (and, with baseline_slope=True, a linear slope in z) fitted to the
     non-contact part. Onset, with x the indentation z - z_c - (d - baseline) for "hertz"
@@ -564,13 +608,19 @@ def contact_point(z_m: ArrayLike, deflection_m: ArrayLike, *, model: str = "hert
     contact side. The fit window runs from below the contact up to where the deflection has
     risen by fit_fraction of its total rise above the baseline; z_c comes from profiling the
     least-squares misfit over z_c (the other parameters are linear given z_c).
+
+    snap=True adds a downward step -c (c >= 0, fitted, `ContactFit.snap_step`) at the
+    contact to the "hertz"/"power" onset: a DMT snap-in too small against the noise to be
+    told on its own (`snap_in_contact`, the pull-off) still pulls a step-free onset fit late
+    (~4 nm for 0.02 nN on the realistic bench; within 1 nm with the step).
     """
     z, d = _check_curve(z_m, deflection_m)
     if model not in (*CONTACT_MODELS, "auto"):
         raise ValueError(f"model must be one of {[*CONTACT_MODELS, 'auto']}, got {model!r}")
     if not 0 < fit_fraction <= 1:
         raise ValueError(f"fit_fraction must be in (0, 1], got {fit_fraction!r}")
-    return _contact_core(z, d, model, baseline_slope, float(fit_fraction), corrected=True)
+    return _contact_core(z, d, model, baseline_slope, float(fit_fraction), corrected=True,
+                         step=bool(snap))
 
 
 def invols_from_force_curve(z_m: ArrayLike, deflection_volts: ArrayLike, *,
@@ -620,7 +670,8 @@ def contact_point_std(z_m: ArrayLike, deflection_m: ArrayLike, fit: ContactFit) 
     win = (z >= lo) & (z <= hi)
     zw, dw = z[win], d[win] - fit.baseline(z[win])
     corrected = fit.model != "linear"
-    rss0, _ = _onset_rss(zw, dw, fit.contact_z, fit.exponent, corrected)
+    with_step = fit.snap_step > 0
+    rss0, _ = _onset_rss(zw, dw, fit.contact_z, fit.exponent, corrected, with_step)
     target = rss0 + max(rss0 / max(zw.size, 1), 1e-300)
     span = max(hi - lo, 1e-15)
     half = []
@@ -629,7 +680,7 @@ def contact_point_std(z_m: ArrayLike, deflection_m: ArrayLike, fit: ContactFit) 
         x = 0.0
         while step < span:
             r, _ = _onset_rss(zw, dw, fit.contact_z + sign * (x + step), fit.exponent,
-                              corrected)
+                              corrected, with_step)
             if r >= target:
                 break
             x += step
@@ -654,9 +705,11 @@ def thermal_fit_std(fit: ThermalFit) -> dict[str, float]:
     f0, q, b = fit.resonance_hz, fit.quality_factor, fit.white_noise_psd
     p0 = amp / f0**4
 
+    g = np.ones_like(f) if fit.filter_gain is None else fit.filter_gain
+
     def model(x):
         u = f / np.exp(x[1])
-        return np.exp(x[0]) / ((1.0 - u * u) ** 2 + (u / np.exp(x[2])) ** 2) + x[3] * p0
+        return g * np.exp(x[0]) / ((1.0 - u * u) ** 2 + (u / np.exp(x[2])) ** 2) + x[3] * p0
 
     x = np.array([np.log(p0), np.log(f0), np.log(q), b / p0])
     m0 = model(x)
@@ -681,6 +734,46 @@ def snap_in_contact(z_m: ArrayLike, deflection_m: ArrayLike, adhesion_deflection
     """Contact z (m) of an extension curve on an adhesive (DMT) sample, and its standard
     uncertainty (m), from the snap-in: with a constant attraction F_ad in contact the
     deflection drops by adhesion_deflection = F_ad / k (m) the moment the tip touches.
+
+    First the lever's swing: a resonant cantilever pulled by F_ad swings at once to about
+    -F_ad / k or beyond, and on an adhesive viscoelastic surface it then keeps bouncing
+    (contact on part of each cycle, mean deflection only 0.1-0.3 of the drop) for several nm
+    of z before it settles in contact. The touch is the first sample whose deflection lies
+    SNAP_SWING of the drop (and SNAP_SWING_SIGMAS noise sigmas) below the free baseline and
+    after which the deflection keeps swinging below it (a fifth of the next SNAP_SWING_WINDOW
+    samples below 3 sigma), walked back to where it left the +/-2 sigma band; its
+    uncertainty combines 3 z steps with the free noise sigma (the thermally moving tip
+    touches early by about that much). When the drop is too small against the noise for
+    the swing to show, the moving-average detector below (`_snap_smoothed`)."""
+    z = np.asarray(z_m, dtype=np.float64)
+    d = np.asarray(deflection_m, dtype=np.float64)
+    delta = float(adhesion_deflection)
+    if not delta > 0 or z.shape != d.shape or d.size < 50:
+        return None
+    n0 = max(int(baseline_fraction * d.size), 10)
+    base = float(np.median(d[:n0]))
+    sigma = 1.4826 * float(np.median(np.abs(d[:n0] - base)))
+    thr = max(SNAP_SWING * delta, SNAP_SWING_SIGMAS * sigma)
+    if thr < 1.5 * delta:
+        dd = d - base
+        for i in (np.flatnonzero(dd[n0:] < -thr) + n0)[:50]:
+            seg = dd[i:i + SNAP_SWING_WINDOW]
+            if seg.size < SNAP_SWING_WINDOW:
+                break
+            if np.mean(seg < -3.0 * sigma) > 0.2:
+                j = int(i)
+                while j > n0 and dd[j - 1] < -2.0 * sigma:
+                    j -= 1
+                step = float(np.median(np.abs(np.diff(z[max(j - 50, 1):j + 1]))))
+                # the z sensor's own noise is in z; the touch's spread is the free tip's
+                return float(z[j]), float(np.hypot(3.0 * step, sigma)) + 1e-13
+    return _snap_smoothed(z, d, delta, baseline_fraction=baseline_fraction)
+
+
+def _snap_smoothed(z_m: ArrayLike, deflection_m: ArrayLike, adhesion_deflection: float,
+                   *, baseline_fraction: float = 0.05) -> tuple[float, float] | None:
+    """The snap-in from a moving average, for drops too small against the noise to show
+    the lever's swing (see `snap_in_contact`).
     The deflection is smoothed by a centred moving average of w samples, w chosen so that
     the smoothed noise is a twentieth of the drop (SNAP_MIN_WINDOW .. SNAP_MAX_WINDOW), and
     the contact is the z where it first falls below the free baseline by SNAP_THRESHOLD of
@@ -722,3 +815,9 @@ SNAP_MAX_WINDOW = 401
 SNAP_MIN_WINDOW = 15
 #: Fraction of the drop at which `snap_in_contact` places the touch.
 SNAP_THRESHOLD = 0.25
+#: The lever's first swing at the touch reaches at least this fraction of F_ad / k ...
+SNAP_SWING = 0.6
+#: ... and this many free-noise sigmas (thermal noise alone stays above it).
+SNAP_SWING_SIGMAS = 6.0
+#: Samples after a candidate touch over which the deflection must keep swinging below.
+SNAP_SWING_WINDOW = 100

@@ -113,7 +113,8 @@ def _emulate_nidaqmx(args: argparse.Namespace, config) -> int:
     target = start_nidaqmx_target(config, host=host, port=port, clock=args.clock)
     print(f"listening {target.url}", flush=True)
     print(f"stage {target.stage.endpoint}  clock {target.core.engine.clock_name}  "
-          f"reset seed {config['noise.seed']}  (clients open {target.url}&can=<stage>)",
+          f"reset seed {config['noise.seed']} unless the client sends one  "
+          f"(clients open {target.url}&can=<stage>)",
           flush=True)
     try:
         stop.wait()

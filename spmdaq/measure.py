@@ -69,12 +69,24 @@ def build_config(opts: MeasureOptions) -> tuple[dict, dict]:
     return cfg, emulator
 
 
+def device_url(url: str, cfg: dict) -> str:
+    """`url`, with a nidaqmx:// device's channel roles from the [nidaqmx] table where its
+    query does not name them (the URL wins); other schemes unchanged."""
+    if not url.startswith("nidaqmx:"):
+        return url
+    from spmdaq.backends.nidaqmx import nidaqmx_url
+
+    return nidaqmx_url(url, cfg.get("nidaqmx", {}))
+
+
 def open_device(opts: MeasureOptions, cfg: dict, emulator: dict, explicit_keys: set[str]):
     """The target: the given URL, or the embedded emulator configured by the file's tables."""
     import spmdaq
 
     if opts.device:
-        return spmdaq.open(opts.device), None
+        dev = spmdaq.open(device_url(opts.device, cfg))
+        apply_device_facts(cfg, dev.info, explicit_keys)
+        return dev, None
     from firmware_sim import parse_config
 
     emu_config = parse_config(emulator)
@@ -85,7 +97,6 @@ def open_device(opts: MeasureOptions, cfg: dict, emulator: dict, explicit_keys: 
                          ("analysis.tip_radius", "cantilever.tip_radius"),
                          ("analysis.poisson", "samples.pdms.poisson"),
                          ("calibration.temperature", "cantilever.temperature"),
-                         ("calibration.ai_filter_hz", "daq.ai_filter_hz"),  # the DAQ card's
                          # the head and the tip the operator has mounted (issue 10) ...
                          ("analysis.piezo_actuates", "piezo.actuates"),
                          ("analysis.tip_shape", "cantilever.tip_shape"),
@@ -96,7 +107,25 @@ def open_device(opts: MeasureOptions, cfg: dict, emulator: dict, explicit_keys: 
         if key not in explicit_keys and emu_key in emu_config:
             table, name = key.split(".")
             cfg[table][name] = emu_config[emu_key]
-    return spmdaq.open("emu://", config=emu_config, clock="freerun"), emu_config
+    dev = spmdaq.open("emu://", config=emu_config, clock="freerun")
+    apply_device_facts(cfg, dev.info, explicit_keys)
+    return dev, emu_config
+
+
+def apply_device_facts(cfg: dict, info, explicit_keys: set[str]) -> None:
+    """Fill in the DAQ facts the device advertises (`DeviceInfo`) where the configuration file
+    does not set them: the deflection channel's anti-alias filter (corner in Hz, order), which
+    the thermal calibration divides out."""
+    ch = next((c for c in info.channels if c.direction == "ai"), None)
+    try:
+        ch = info.channel("ai", "deflection")
+    except ValueError:
+        pass
+    if ch is None or "calibration.ai_filter_hz" in explicit_keys:
+        return
+    cfg["calibration"]["ai_filter_hz"] = float(ch.filter_hz)
+    if ch.filter_order > 0 and "calibration.ai_filter_order" not in explicit_keys:
+        cfg["calibration"]["ai_filter_order"] = int(ch.filter_order)
 
 
 def _explicit_keys(path: str | None) -> set[str]:
@@ -214,10 +243,12 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
     if device is not None:
         dev, owned = device, False
         emu_config = None if resume is None else emu_config
+        if resume is None:
+            apply_device_facts(cfg, dev.info, explicit)
     elif resume is not None:
         import spmdaq
 
-        dev = (spmdaq.open(opts.device) if opts.device else
+        dev = (spmdaq.open(device_url(opts.device, cfg)) if opts.device else
                spmdaq.open("emu://", config=emu_config, clock="freerun"))
         owned = True
     else:

@@ -51,12 +51,15 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "force_curve_retract_volts": 4.0,
         "force_curve_overshoot_volts": 1.0,  # extend past 0 V: hysteresis shortens the return
         "force_curve_duration": 0.4,  # s for the whole retract-and-extend curve
-        "force_curve_dwell": 0.0,  # s held retracted before the extension (surface recovery)
+        "force_curve_dwell": 0.2,  # s held retracted before the extension (surface recovery)
         "resonance_hz": 10000.0,  # Hz, free resonance, used when skipped (else thermal fit)
         "quality_factor": 20.0,  # free Q, used when skipped (else thermal fit)
         "z_sensor_uncertainty": 0.01,  # relative standard uncertainty of the z-sensor scale
-        "ai_filter_hz": 20e3,  # Hz, the DAQ's AI anti-alias filter (4th-order Butterworth, the
-        # default bench's; 0 = none): a fact of the DAQ card, from its data sheet
+        # the DAQ's AI anti-alias filter, which the thermal fit divides out: a fact of the card.
+        # Unless the file sets them, both come from the device (IDENTIFY's channel record, or
+        # DAQmx AI.Lowpass.CutoffFreq); 0 Hz = no filter
+        "ai_filter_hz": 0.0,  # Hz, Butterworth corner
+        "ai_filter_order": 4,  # Butterworth order
     },
     "approach": {
         "max_travel": 25e-6,  # m of coarse z travel
@@ -76,6 +79,12 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "cantilever_model": "oscillator",  # "oscillator" | "quasi_static" (the seed's P = k d)
         "piezo_actuates": "tip",  # "tip" (tip-scanning head) | "sample"
     },
+    "nidaqmx": {  # channel roles on a nidaqmx:// device (docs/nidaqmx.md): the card's
+        # terminals; a role named in the --device URL's query wins over this table
+        "ao": "ao0",  # AO terminal driving the piezo amplifier
+        "deflection": "ai0",  # AI terminal of the deflection signal
+        "zsensor": "ai1",  # AI terminal of the z position sensor
+    },
     "map": {  # spmdaq map (docs/maps.md); the tables above apply to its setup and pixels
         "period": 0.25,  # s, one copy of the per-pixel drive (f_lo = 1/period)
         "reference": "sapphire",  # the hard reference site the drive is learned and played on
@@ -87,6 +96,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "force_curve_duration": 0.19,  # s
         "force_curve_retract_volts": 2.0,  # V: frees the tip (100 nm at 50 nm/V)
         "force_curve_overshoot_volts": 0.4,  # V
+        # the retract is fast and the curve dwells retracted before the extension: on an
+        # adhesive viscoelastic phase the surface must recover from its indent before the
+        # re-touch (spmdaq/maps/force_curve.py); 0.02 + 0.059 s replace the 0.079 s retract
+        "force_curve_retract_time": 0.02,  # s
+        "force_curve_dwell": 0.059,  # s
         "model": "prony",  # per-pixel model (the analysis table's choice, fixed for speed)
         "prony_terms": 4,  # per-pixel Prony terms (0 = picked by BIC per pixel, ~50x slower)
     },
@@ -105,7 +119,7 @@ _POSITIVE = {"measure.sample_rate", "measure.normal_load", "excitation.cutoff_hz
              "approach.timeout",
              "measure.ao_slew", "measure.deflection_max", "miic.target_error",
              "map.period", "map.retract_distance", "map.force_curve_duration",
-             "map.force_curve_retract_volts"}
+             "map.force_curve_retract_volts", "map.force_curve_retract_time"}
 
 
 #: Keys that take one of a few words.
@@ -117,7 +131,12 @@ CHOICES = {"analysis.model": ("prony", "kww", "auto"),
 #: Relative uncertainties: >= 0 and < 1.
 _RELATIVE = {"calibration.z_sensor_uncertainty", "analysis.tip_radius_uncertainty",
              "analysis.tip_half_angle_uncertainty"}
-_NON_NEGATIVE = {"calibration.ai_filter_hz", "calibration.force_curve_dwell"}
+_NON_NEGATIVE = {"calibration.ai_filter_hz", "calibration.force_curve_dwell",
+                 "map.force_curve_dwell"}
+
+
+#: Keys naming an NI card's terminal: the kind ('ao' or 'ai') followed by its number.
+_TERMINALS = {"nidaqmx.ao": "ao", "nidaqmx.deflection": "ai", "nidaqmx.zsensor": "ai"}
 
 
 class MeasureConfigError(ValueError):
@@ -152,6 +171,12 @@ def _check(table: str, key: str, value: Any, default: Any) -> Any:
             raise MeasureConfigError(f"config key '{name}' = {value!r}: must be a list of "
                                      f"{len(default)} numbers")
         return [float(x) for x in value]
+    if name in _TERMINALS:
+        kind = _TERMINALS[name]
+        if not (isinstance(value, str) and value.startswith(kind) and value[2:].isdigit()):
+            raise MeasureConfigError(f"config key '{name}' = {value!r}: must be an "
+                                     f"{kind.upper()} terminal name like '{default}'")
+        return value
     if name in CHOICES and value not in CHOICES[name]:
         raise MeasureConfigError(f"config key '{name}' = {value!r}: must be one of "
                                  + ", ".join(repr(c) for c in CHOICES[name]))
@@ -179,6 +204,9 @@ def parse_measure_config(tables: Mapping[str, Any]) -> tuple[dict[str, dict[str,
                                  "copy absorbs transients, two steady copies estimate noise)")
     if ex["cutoff_hz"] >= measure["measure"]["sample_rate"] / 2:
         raise MeasureConfigError("config key 'excitation.cutoff_hz' must be below Nyquist")
+    if measure["nidaqmx"]["deflection"] == measure["nidaqmx"]["zsensor"]:
+        raise MeasureConfigError("config keys 'nidaqmx.deflection' and 'nidaqmx.zsensor' "
+                                 "name the same terminal")
     lo, hi = measure["analysis"]["band_hz"]
     if not 0 < lo < hi:
         raise MeasureConfigError("config key 'analysis.band_hz' must be [lo, hi] with 0 < lo < hi")

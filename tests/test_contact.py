@@ -175,3 +175,76 @@ def test_force_curve_dwell_lets_the_viscoelastic_surface_recover(dwell, late_nm)
     got = snap_in_contact(z, d, cfg["samples.pdms.adhesion_force"] / 0.2)
     assert got is not None and abs(got[0] - touch) < 0.5e-9
     assert late_nm[0] < got[0] * 1e9 < late_nm[1]
+
+
+SNAP_CASES = {  # (emulator overrides, AO volts of the load): adhesive curves whose lever
+    # bounces after the touch (contact on part of each cycle over several nm of z)
+    "sphere": ({}, 1.7),
+    "high_q": ({"cantilever.quality_factor": 100.0}, 1.7),
+    "sticky": ({"samples.pdms.adhesion_force": 0.5e-9}, 1.7),
+    "weak_adhesion": ({"samples.pdms.adhesion_force": 0.05e-9}, 1.7),
+    "sample_scanner_low_q": ({"piezo.actuates": "sample", "cantilever.quality_factor": 5.0,
+                              "cantilever.free_resonance_hz": 7000.0}, 1.7),
+}
+
+
+@pytest.mark.parametrize("case, seed", [("sphere", 0)] + [(c, 1) for c in sorted(SNAP_CASES)])
+def test_snap_in_finds_the_first_touch_of_a_bouncing_lever(case, seed):
+    """Realistic bench (oscillator lever, DMT adhesion, seed PDMS), the default 0.2 s dwell:
+    after the snap-in the lever bounces (mean deflection only 0.1-0.3 of F_ad/k) for 5-15 nm
+    of z before it settles; a quarter-of-the-drop threshold on a moving average put the
+    contact there, 7-14 nm late. Truth, independent of the detector: the undisturbed surface
+    meets the free tip where the true piezo z crosses 0 (simulate's set-up). The pull-off
+    force from the retract is the configured adhesion."""
+    from pathlib import Path
+
+    import firmware_sim as fs
+    from spmdaq.calibration import extension_start, force_curve_waveform, snap_in_contact
+
+    over, vload = SNAP_CASES[case]
+    cfg = fs.load_config(Path(fs.__file__).parent / "configs" / "realistic.toml").replace(
+        **over)
+    ao = force_curve_waveform(50e3, retract_volts=4.0, duration=0.4, overshoot_volts=1.0,
+                              dwell=0.2)
+    pre = np.concatenate([np.linspace(0, vload, 2500), np.full(100, vload)])
+    r = fs.simulate(cfg, np.concatenate([pre, vload + ao]), site="pdms", seed=seed)
+    a = pre.size + extension_start(ao, latency_samples=r.latency_samples)
+    b = pre.size + int(np.argmax(ao)) + r.latency_samples
+    z = np.asarray(r.z_sensor) * cfg["piezo.z_sensor_nm_per_volt"] * 1e-9
+    d = np.asarray(r.deflection) * cfg["cantilever.invols_nm_per_volt"] * 1e-9
+    k, f_ad = cfg["cantilever.spring_constant"], cfg["samples.pdms.adhesion_force"]
+    pull = pull_off_force(d[pre.size:a], k)
+    assert pull == pytest.approx(f_ad, rel=0.15)
+    truth = z[a + int(np.argmax(np.asarray(r.z_piezo[a:b]) > 0))]
+    got = snap_in_contact(z[a:b], d[a:b], pull / k)
+    assert got is not None
+    # the thermally moving tip touches early, when an excursion of its 0.25 nm rms reaches the
+    # surface (2-3 sigma for a narrow-band Q 100 lever): a bound of 4 sigma
+    assert abs(got[0] - truth) < 1.0e-9, (got[0] - truth)
+    assert abs(got[0] - truth) < 4 * got[1] and got[1] < 1.5e-9
+
+
+@pytest.mark.parametrize("over, vload, free", [
+    ({}, 1.7, True),
+    # k 0.2 N/m on a 30 nm sphere, ~270 nm deep under its 2 nN setpoint: a 4 V retract
+    # never frees the tip (the plan then retracts further)
+    ({"cantilever.spring_constant": 0.2, "cantilever.tip_radius": 30e-9}, 5.3, False)])
+def test_a_force_curve_that_never_frees_the_tip_is_told(over, vload, free):
+    from pathlib import Path
+
+    import firmware_sim as fs
+    from spmdaq.calibration import extension_start, force_curve_waveform
+    from spmdaq.plans.broadband import ForceCurve, _has_free_baseline
+
+    cfg = fs.load_config(Path(fs.__file__).parent / "configs" / "realistic.toml").replace(
+        **over)
+    ao = force_curve_waveform(50e3, retract_volts=4.0, duration=0.4, overshoot_volts=1.0)
+    pre = np.concatenate([np.linspace(0, vload, 2500), np.full(100, vload)])
+    r = fs.simulate(cfg, np.concatenate([pre, vload + ao]), site="pdms")
+    z = np.asarray(r.z_sensor[pre.size:]) * cfg["piezo.z_sensor_nm_per_volt"] * 1e-9
+    a = extension_start(ao, latency_samples=r.latency_samples)
+    curve = ForceCurve("pdms", ao, z, np.asarray(r.deflection[pre.size:]), a,
+                       int(np.argmax(ao)) + r.latency_samples)
+    # truth: the tip is out of contact at the start of the extension or not
+    assert (r.indentation[pre.size + a] == 0.0) == free
+    assert _has_free_baseline(curve) == free

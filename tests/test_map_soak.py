@@ -1,4 +1,5 @@
-"""Acceptance of issue 11 on the 32x32 two-phase map (pytest -m soak; minutes, not CI).
+"""Acceptance of issue 11 on the 32x32 two-phase map (pytest -m soak; minutes, not CI), on
+the emulator's realistic default bench with the example's adhesive phases (DMT 0.2 / 0.1 nN).
 
 - embedded emulator (freerun): labels >= 98 % right on pixels more than one pixel from a
   boundary, each phase's median J(t) within 3 % of its Prony table on [1/4500, 1/(2 pi f_lo)],

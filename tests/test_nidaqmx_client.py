@@ -25,8 +25,8 @@ from nidaqmx.stream_readers import AnalogMultiChannelReader  # noqa: E402
 from tests.conftest import emulate  # noqa: E402
 
 LATENCY = 3  # configured below, not the default (2): the backend must measure it
-# No AI anti-alias filter here: with the default 20 kHz 4th-order filter the first answering
-# sample comes one sample later (the filter's delay), which a real card's probe would see too.
+# No AI anti-alias filter here (the default bench's is in test_nidaqmx_filter.py): the backend
+# then probes at 50 kS/s and reports no filter on its AI channels.
 CONFIG = f"""
 [daq]
 latency_samples = {LATENCY}
@@ -79,6 +79,8 @@ def test_z_sensor_follows_the_drive_with_the_latency_the_backend_reports(ni_devi
 
     with spmdaq.open(f"{url}&can={stage}") as dev:  # only to read what it measured
         reported = dev.info.latency_samples
+        assert all((c.filter_hz, c.filter_order) == (0.0, 0) for c in dev.info.channels)
+        assert dev.backend.probe_rate == RATE
     assert reported == LATENCY
     n, k0, step = 4000, 1500, 0.4
     drive = np.zeros(n)

@@ -173,7 +173,10 @@ def parse_identify(p: bytes) -> dict:
         ranges = [struct.unpack_from("<ff", p, pos + 8 * k) for k in range(n_ranges)]
         pos += 8 * n_ranges
         name, pos = read_str8(p, pos)
-        channels.append(dict(id=cid, direction=direction, bits=bits, ranges=ranges, name=name))
+        filter_hz, filter_order = struct.unpack_from("<fB", p, pos)
+        pos += 5
+        channels.append(dict(id=cid, direction=direction, bits=bits, ranges=ranges, name=name,
+                             filter_hz=filter_hz, filter_order=filter_order))
     info["channels"] = channels
     assert pos == len(p), "IDENTIFY_REPLY has bytes after the last channel record"
     return info
@@ -597,6 +600,9 @@ def test_handshake_identify_configure_limits(link):
     for c in info["channels"]:
         assert 1 <= c["bits"] <= 16 and c["ranges"]
         assert all(lo < hi for lo, hi in c["ranges"])
+    # the default bench's DAQ: a 20 kHz 4th-order Butterworth in front of each AI converter
+    assert [(c["filter_hz"], c["filter_order"]) for c in info["channels"]] == [
+        (0.0, 0), (20000.0, 4), (20000.0, 4)]
 
     rate, ao_lo, ao_hi, ai_lo, ai_hi, block, mask = s.configure(50_000.0, 400, 0b11)
     assert abs(rate - 50_000.0) <= 0.01 * 50_000 and (block, mask) == (400, 0b11)
@@ -1038,7 +1044,7 @@ def test_run_stops_at_the_deflection_abort(sess):
     retracts its stage, a motion that advances the counter past the run."""
     r = deflection_abort(sess)
     st, j = r["st"], r["j"]
-    assert st["ao_hold_code"] == r["wf"][j]
+    assert st["ao_hold_code"] == r["wf"][j % len(r["wf"])]  # a finite run repeats it (7.7)
     assert st["samples_captured"] == j + 1
     assert st["sample_counter"] >= r["c0"] + j + 1  # more once the retract has run
 

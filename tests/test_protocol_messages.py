@@ -298,8 +298,8 @@ IDENTIFY_REPLY = IdentifyReply(  # what `spmdaq emulate --tcp` returns (its stag
     can_endpoint="socketcand://127.0.0.1:29536/can0",
     channels=(
         ChannelInfo(0, ChannelDirection.AO, 16, "piezo", ((-10.0, 10.0),)),
-        ChannelInfo(0, ChannelDirection.AI, 16, "deflection", ((-10.0, 10.0),)),
-        ChannelInfo(1, ChannelDirection.AI, 16, "zsensor", ((-10.0, 10.0),)),
+        ChannelInfo(0, ChannelDirection.AI, 16, "deflection", ((-10.0, 10.0),), 20000.0, 4),
+        ChannelInfo(1, ChannelDirection.AI, 16, "zsensor", ((-10.0, 10.0),), 20000.0, 4),
     ),
 )
 

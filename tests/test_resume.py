@@ -55,6 +55,11 @@ def test_resume_after_the_target_died(tmp_path, die_at, redone):
         np.testing.assert_array_equal(after[group]["drive"], data["drive"])
     out = json.loads((tmp_path / "out.json").read_text())
     check_result(out)
+    if redone == "approach_pdms_2":  # died while learning: the resumed learner goes on from
+        # the recorded trials (replayed), so its next trial improves on them as the
+        # interrupted session's would have (MIIC's first update takes ~20 % to ~2 %)
+        errors = out["miic"]["rms_error"]
+        assert len(errors) == 2 and errors[1] < 0.25 * errors[0]
     # the thermal fit's resonance and Q travel through the resume (issue 10)
     assert out["calibration"]["resonance_hz"] == pytest.approx(float(cal["resonance_hz"]))
     assert out["calibration"]["quality_factor"] == pytest.approx(float(cal["quality_factor"]))

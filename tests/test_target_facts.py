@@ -91,9 +91,12 @@ def test_approach_stops_on_measured_volts_and_contact_is_the_controller_s_latch(
             dev.stage.move_to("pdms", timeout=30)
         cap = dev.acquire(np.zeros(2000), sample_rate=50e3)
         # held at the stopping point: the input reads the 0.2 V setpoint (12 nm of true
-        # deflection), not the 0.28 V that 0.2 V x 85 nm/V = 17 nm would read at 60 nm/V
-        # (within one sample of motor travel: 20 um/s / 50 kS/s = 0.4 nm = 6.7 mV)
-        assert 0.2 <= cap.volts["deflection"].mean() < 0.2 + 0.4e-9 / 60e-9 + 0.002
+        # deflection), not the 0.28 V that 0.2 V x 85 nm/V = 17 nm would read at 60 nm/V.
+        # The controller acts on the AI reading, which lags the tip by the converter's
+        # latency plus ~1 sample of anti-alias filter delay; each sample of lag is
+        # 20 um/s / 50 kS/s = 0.4 nm = 6.7 mV of motor travel past the setpoint
+        lag = dev.info.latency_samples + 1
+        assert 0.2 <= cap.volts["deflection"].mean() < 0.2 + (lag + 1) * 0.4e-9 / 60e-9
         dev.stage.retract(2e-6, timeout=30)
         assert dev.stage.status().in_contact is False
         dev.stage.move_to("pdms", timeout=30)

@@ -102,10 +102,9 @@ SOAK_CASES = {
                                                         beta=0.5), 0.02),
     "stiff_cantilever_cone": ('[cantilever]\nspring_constant = 0.2\nfree_resonance_hz = 15000.0\n'
                               'quality_factor = 30.0\ntip_shape = "cone"\n'
-                              'tip_half_angle_deg = 35.0\n'
                               # the deep cone indent needs the surface to recover before the
-                              # re-approach (docs/analysis.md, contact points)
-                              '[calibration]\nforce_curve_dwell = 0.2\n',
+                              # re-approach: the default 0.2 s force-curve dwell
+                              'tip_half_angle_deg = 35.0\n',
                               lambda t: prony_truth(t, **SEED), 0.03),
     "sample_scanner_paraboloid": ('[piezo]\nactuates = "sample"\n[cantilever]\n'
                                   'tip_shape = "paraboloid"\nfree_resonance_hz = 8000.0\n'
@@ -134,6 +133,24 @@ def test_other_plants_within_3_percent(tmp_path):
         if e["coverage"] < 0.9:
             misses.append(name)
     assert len(misses) <= 1, misses
+
+
+@pytest.mark.soak
+def test_other_benches_measured_from_outside_over_tcp(tmp_path):
+    """Issue 10, from outside: eight plants / cantilevers / tips / materials served by
+    `spmdaq emulate --config FILE --tcp`, measured by `spmdaq measure --device tcp://...` with
+    a host file of operator facts only (tools/bench/twin_sweep.py): J(t) within 3 %, moduli
+    within 5 %, the +/- 2 sigma band covering the truth at >= 90 % of the time points in all
+    cases but at most one. ~30 min on 2 cores."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools" / "bench"))
+    from twin_sweep import CASES, run_case
+
+    rows = [run_case(name, tmp_path) for name in CASES]
+    for r in rows:
+        assert "error" not in r, r
+        assert r["J_max"] < 0.03, r
+        assert abs(r["instantaneous"]) < 0.05 and abs(r["relaxed"]) < 0.05, r
+    assert sum(r["coverage_2sigma"] < 0.9 for r in rows) <= 1, rows
 
 
 def merge_toml(base: str, extra: str) -> str:

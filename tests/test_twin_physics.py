@@ -153,6 +153,66 @@ def test_oscillator_differs_from_quasi_static_in_band(realistic):
     assert mismatch > 0.05
 
 
+@pytest.mark.parametrize("rate", [50e3, 100e3])
+def test_free_ringdown_is_the_damped_oscillator(realistic, rate):
+    """Free tip (surface 1 um away, no noise, no drive) released from 10 nm at rest: its
+    deflection is the damped cosine of m x'' + c x' + k x = 0, written out here, to 1e-4 of
+    its envelope over 20 periods (plain BDF2 at these 1 us sub-steps is 16 % off by then: the
+    scheme's mass and damping are refitted so its free poles are exact)."""
+    cfg = realistic.replace(**QUIET, **{"daq.ai_filter_hz": 0.0, "daq.sample_rate": rate})
+    f0, q = cfg["cantilever.free_resonance_hz"], cfg["cantilever.quality_factor"]
+    w0 = 2 * np.pi * f0
+    sig, wd = -w0 / (2 * q), w0 * np.sqrt(1 - 1 / (4 * q * q))
+    x0 = 10e-9
+
+    def x(t):  # x(0) = x0, x'(0) = 0
+        return x0 * np.exp(sig * t) * (np.cos(wd * t) - sig / wd * np.sin(wd * t))
+
+    def v(t):
+        return x0 * np.exp(sig * t) * (sig**2 / wd + wd) * -np.sin(wd * t)
+
+    plant = fs.plant.Plant(cfg, site="pdms", stage_z=-cfg["samples.pdms.surface_height"] - 1e-6)
+    hs = 1 / rate / plant.params.scalars[25]  # P_SUBSTEPS
+    st = plant.state
+    st[K.S_OSC_INIT] = 1.0
+    st[K.S_ST_PREV] = st[K.S_STAGE_Z] + cfg["samples.pdms.surface_height"]
+    st[K.S_TIP_X], st[K.S_TIP_V] = x(0.0), v(0.0)
+    st[K.S_TIP_XM], st[K.S_TIP_VM] = x(-hs), v(-hs)
+    n = int(20 / f0 * rate)
+    out = plant.run(np.zeros(n))
+    t = np.arange(1, n + 1) / rate
+    assert out.contact_samples == 0
+    # relative to the decaying envelope: the error does not grow (exact frequency and decay)
+    err = np.abs(out.deflection - x(t)) / (x0 * np.exp(sig * t))
+    assert err.max() < 1e-4
+
+
+def test_piezo_path_between_samples_is_exact():
+    """params.piezo_substeps: the piezo position at each sub-step end, from the modes' state at
+    the sample's end and the held input, equals scipy's integration of the mode ODE
+    y'' + 2 z w y' + w^2 y = w^2 u over the sample (from the state at its start)."""
+    from firmware_sim.plant.params import piezo_substeps
+
+    freqs, damps, weights = [3700.0, 9800.0], [0.03, 0.04], [0.92, 0.08]
+    dt, n_sub = 1 / FS, 20
+    table = piezo_substeps(freqs, damps, weights, dt, n_sub).reshape(n_sub, 2, 3)
+    u = 7e-9
+    start = [(2e-9, 3e-5), (-1e-9, -4e-5)]
+    th = np.arange(1, n_sub + 1) / n_sub
+    expected = np.zeros(n_sub)
+    end = []
+    for (f, z, w), p0 in zip(zip(freqs, damps, weights, strict=True), start, strict=True):
+        om = 2 * np.pi * f
+        sol = solve_ivp(lambda _, y, om=om, z=z: [y[1], om**2 * (u - y[0]) - 2 * z * om * y[1]],
+                        (0, dt), p0, t_eval=th * dt, rtol=1e-12, atol=1e-22)
+        expected += w * sol.y[0]
+        end.append(sol.y[:, -1])
+    got = sum(table[:, m, 0] * end[m][0] + table[:, m, 1] * end[m][1] + table[:, m, 2] * u
+              for m in range(2))
+    assert np.max(np.abs(got - expected)) < 1e-6 * np.ptp(expected) + 1e-21
+    assert np.ptp(expected) > 1e-9  # the piezo really moves within the sample
+
+
 def test_thermal_force_out_of_and_in_contact(realistic):
     cfg = realistic.replace(**{"noise.deflection_rms": 0.0, "noise.drift_rate_rms": 0.0,
                                "daq.ai_filter_hz": 0.0})

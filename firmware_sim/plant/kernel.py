@@ -33,7 +33,8 @@ S_ST_PREV, S_ZD_PREV, S_Z_PREV, S_OSC_INIT = 16, 17, 18, 19  # last sample: stag
 S_CONTACT_A = 20  # sphere: contact radius (m), the Newton start
 S_FU0, S_FU1, S_FILT_INIT = 21, 22, 23  # anti-alias filter: last inputs (deflection, z sensor)
 S_CONTACT_A_PREV = 24  # sphere: contact radius one solve before S_CONTACT_A (m), predictor
-N_STATE = 25
+S_ZIN_PREV = 25  # piezo input held over the last sample interval (m), for the sub-step table
+N_STATE = 26
 
 # Indices into the block flag vector returned by the kernel.
 F_AO_CLIPPED, F_AI_CLIPPED, F_STAGE_STOP, F_CONTACT_SAMPLES = 0, 1, 2, 3
@@ -41,6 +42,7 @@ F_STEPPED = 4  # samples stepped (less than the block when the deflection limit 
 N_FLAGS = 5
 
 NEWTON_MAX_ITER = 40
+SPHERE_STEP_TOL = 3e-5  # sphere Newton: last step below this fraction of a ends it
 
 
 @njit(cache=True)
@@ -122,9 +124,10 @@ def _solve_sphere(s: float, k: float, c1: float, jeff: float, c: float, r: float
         else:
             lo = a
         a_new = a - f / (dh * (2.0 * a + aa))
-        if f == 0.0 or abs(a_new - a) <= 1e-7 * a:
-            # quadratic convergence: a_new is exact to ~1e-14 relative; h at a_new to first
-            # order (the neglected term is O((a_new - a)^2), ~1e-14 h), no new logarithm
+        if f == 0.0 or abs(a_new - a) <= SPHERE_STEP_TOL * a:
+            # quadratic convergence: a_new is exact to ~(a_new - a)^2 / (2 a^2) ~ 1e-9 relative;
+            # h at a_new to first order (the neglected term is of that size too), no new
+            # logarithm: from the sub-step predictor (~1e-5) that is one evaluation per solve
             if lo <= a_new <= hi:
                 return h + dh * (a_new - a), a_new
             return h, a
@@ -213,6 +216,23 @@ def _contact_general(s_eff, s_eff0, k, shape, c1, r, jeff, adhesion, prony_a, pr
 
 
 @njit(cache=True)
+def _contact_none(prony_a, prony_b, prony_c, prony_x, state):
+    """`_contact_general` for a sub-step that cannot touch (out of contact, surface below the
+    tip even without the adhesion shift): the Prony states relax with P_c = 0, same
+    arithmetic. Kept apart so the free sub-step loop carries no solver code (~2x faster)."""
+    p1 = state[S_FORCE]
+    p2 = state[S_FORCE_PREV]
+    for i in range(prony_a.shape[0]):
+        xi = (prony_a[i] * prony_x[i] + prony_b[i] * (0.0 - p1)
+              + prony_c[i] * (0.0 - 2.0 * p1 + p2))
+        prony_x[i] = xi if abs(xi) > 1e-200 else 0.0
+    state[S_FORCE_PREV] = p1
+    state[S_FORCE] = 0.0
+    state[S_INDENT] = 0.0
+    state[S_CONTACT] = 0.0
+
+
+@njit(cache=True)
 def _contact(s, k, c1, jeff, prony_a, prony_b, prony_c, prony_j, prony_x, state):
     """One sample of the tip-sample contact for surface height s (m above the free tip).
 
@@ -279,41 +299,36 @@ def _filter_step(u0, u1, x, ch, phi, g1, g2, cvec, xs):
 
 
 @njit(cache=True)
-def _filter_hermite(n_sub, phi, g1, g2):
-    """The AI filter over one sample of n_sub sub-steps for an input that follows, between the
-    sub-step instants, the cubic Hermite segment through (z0, dz0 dt) and (z1, dz1 dt): the
-    sub-step recursion x <- Phi x + G1 u_j-1 + G2 u_j composed over the sample, so that
-    x_end = M x_start + B @ (z0, dz0 dt, z1, dz1 dt). Returns (M, B)."""
+def _filter_weights(n_sub, phi, g1, g2):
+    """The AI filter over one sample of n_sub sub-steps as weights on its sub-step inputs: the
+    recursion x <- Phi x + G1 u_j-1 + G2 u_j (j = 0 .. n_sub-1, u_-1 the last input of the
+    previous sample) composed, x_end = M x_start + sum_j W[j + 1] u_j. Returns (M, W)."""
     nf = phi.shape[0]
     m = np.eye(nf)
-    b = np.zeros((nf, 4))
-    w_prev = np.array([1.0, 0.0, 0.0, 0.0])  # Hermite weights at th = 0
-    w = np.empty(4)
-    tmp_m = np.empty((nf, nf))
-    tmp_b = np.empty((nf, 4))
+    w = np.zeros((n_sub + 1, nf))
+    tmp = np.empty(nf)
     for j in range(n_sub):
-        th = (j + 1.0) / n_sub
-        th2 = th * th
-        th3 = th2 * th
-        w[0] = 2.0 * th3 - 3.0 * th2 + 1.0
-        w[1] = th3 - 2.0 * th2 + th
-        w[2] = 3.0 * th2 - 2.0 * th3
-        w[3] = th3 - th2
+        # one more step: every earlier weight and M are multiplied by Phi
+        for q in range(j + 1):
+            for i in range(nf):
+                acc = 0.0
+                for e in range(nf):
+                    acc += phi[i, e] * w[q, e]
+                tmp[i] = acc
+            for i in range(nf):
+                w[q, i] = tmp[i]
+        for i in range(nf):
+            w[j, i] += g1[i]
+            w[j + 1, i] = g2[i]
+        mm = np.empty((nf, nf))
         for i in range(nf):
             for q in range(nf):
                 acc = 0.0
                 for e in range(nf):
                     acc += phi[i, e] * m[e, q]
-                tmp_m[i, q] = acc
-            for q in range(4):
-                acc = g1[i] * w_prev[q] + g2[i] * w[q]
-                for e in range(nf):
-                    acc += phi[i, e] * b[e, q]
-                tmp_b[i, q] = acc
-        m[:, :] = tmp_m
-        b[:, :] = tmp_b
-        w_prev[:] = w
-    return m, b
+                mm[i, q] = acc
+        m[:, :] = mm
+    return m, w
 
 
 @njit(cache=True, nogil=True)
@@ -325,9 +340,10 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
     """Advance the plant over len(ao) samples.
 
-    ao: AO volts (float64[n]); noise: standard normals (float64[n, 5 + S]: sensor, thermal x2,
-    drift, z sensor, then S thermal-force draws per sample for the oscillator's S sub-steps);
-    sc: scalar parameters (see params.P_*); sub_a/b/c: Prony coefficients per sub-step;
+    ao: AO volts (float64[n]); noise: standard normals (float64[n, 5 + G]: sensor, thermal x2,
+    drift, z sensor, then G thermal-force draws per sample, one per group of P_THERMAL_HOLD of
+    the oscillator's S sub-steps); sc: scalar parameters (see params.P_*) followed by the
+    piezo's sub-step table (params.piezo_substeps); sub_a/b/c: Prony coefficients per sub-step;
     filt_*: the AI anti-alias filter (params.anti_alias_filter); state, hyst_y, mode_x,
     prony_x, delay, filt_x (2 channels x filter order): plant state, updated in place. The
     coarse stage moves at stage_velocity (m/sample, signed) until it reaches stage_target (m),
@@ -350,14 +366,16 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
     shape = int(sc[P.P_SHAPE])
     tip_r, adhesion = sc[P.P_TIP_RADIUS], sc[P.P_ADHESION]
     n_sub = int(sc[P.P_SUBSTEPS])
-    mass, damp, thermal = sc[P.P_MASS], sc[P.P_DAMPING], sc[P.P_THERMAL_FORCE]
+    # BDF2 mass and damping fitted to the free oscillator's exact poles (params)
+    mass, damp, thermal = sc[P.P_MASS_BDF], sc[P.P_DAMPING_BDF], sc[P.P_THERMAL_FORCE]
+    hold = int(sc[P.P_THERMAL_HOLD])
     jeff_sub = sc[P.P_JEFF_SUB]
     filtered = sc[P.P_FILTER] != 0.0
     # BDF2 with constant sub-step hs (s): v1 = alpha x1 - bx, a1 = alpha v1 - bv
     alpha = 1.5 / sc[P.P_SUBSTEP_DT]
     half_inv_h = 0.5 / sc[P.P_SUBSTEP_DT]
-    dt = sc[P.P_SUBSTEP_DT] * n_sub  # s, sample period
     k_eff = mass * alpha * alpha + damp * alpha + k
+    inv_k_eff = 1.0 / k_eff
     adh_shift = adhesion / k_eff
     adh_shift_qs = adhesion / k
     n_delay = delay.shape[0]
@@ -367,12 +385,14 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
     scratch = np.empty(n_filt)
     moving = stage_velocity != 0.0
     if oscillator and filtered:
-        # z channel: its input is the piezo's Hermite segment, known per sample -> the
-        # sub-step recursion composed once per block (same filter, ~30x fewer operations)
-        filt_m, filt_bz = _filter_hermite(n_sub, filt_phi, filt_g1, filt_g2)
+        # both AI channels: the filter's sub-step recursion composed over the sample as
+        # weights on the sub-step inputs (the tip's deflection, the piezo's exact path)
+        filt_md, filt_wd = _filter_weights(n_sub, filt_phi, filt_g1, filt_g2)
     else:
-        filt_m, filt_bz = np.eye(n_filt), np.zeros((n_filt, 4))
-    herm = np.empty(4)
+        filt_md, filt_wd = np.eye(n_filt), np.zeros((n_sub + 1, n_filt))
+    zsub = np.zeros(n_sub)  # piezo z at the end of each sub-step of the sample (m)
+    fa = np.empty(n_filt)  # deflection filter: input-driven part over the sample
+    fb = np.empty(n_filt)  # deflection filter: state at the sample start
 
     for n in range(ao.shape[0]):
         code, clipped = _quantize(ao[n], ao_lsb, ao_lo, ao_hi)
@@ -404,14 +424,26 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
 
         z = 0.0
         zd = 0.0
+        if oscillator:
+            for j in range(n_sub):
+                zsub[j] = 0.0
+            u_prev = state[S_ZIN_PREV]
         for m in range(n_modes):
             p0 = mode_x[m, 0]
             p1 = mode_x[m, 1]
             z += mode_weight[m] * p0
             zd += mode_weight[m] * p1
+            if oscillator:
+                # the exact piezo path over the last sample interval (input u_prev held):
+                # per sub-step, weights on this mode's state at its end (params.piezo_substeps)
+                t0 = P.P_PIEZO_TABLE + 3 * m
+                for j in range(n_sub):
+                    t = t0 + 3 * n_modes * j
+                    zsub[j] += sc[t] * p0 + sc[t + 1] * p1 + sc[t + 2] * u_prev
             mode_x[m, 0] = mode_phi[m, 0, 0] * p0 + mode_phi[m, 0, 1] * p1 + mode_gamma[m, 0] * z_in
             mode_x[m, 1] = mode_phi[m, 1, 0] * p0 + mode_phi[m, 1, 1] * p1 + mode_gamma[m, 1] * z_in
         state[S_Z_PIEZO] = z
+        state[S_ZIN_PREV] = z_in
 
         if moving:
             sz = state[S_STAGE_Z] + stage_velocity
@@ -465,11 +497,13 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
         else:
             # The tip is a damped point mass (absolute position x, m, up); the piezo moves the
             # sample surface (s) or the cantilever base (b = -z). Between samples the piezo
-            # follows the cubic Hermite through its position and velocity at both ends (the
-            # modes' own states), the coarse stage a straight line.
+            # follows its exact path (zsub, the modes driven by the held input), the coarse
+            # stage a straight line.
             st_now = state[S_STAGE_Z] + height
             if state[S_OSC_INIT] == 0.0:
                 state[S_OSC_INIT] = 1.0
+                for j in range(n_sub):  # no interval before power-up: the piezo rests at z
+                    zsub[j] = z
                 state[S_ST_PREV], state[S_ZD_PREV], state[S_Z_PREV] = st_now, zd, z
                 state[S_TIP_X] = state[S_TIP_XM] = -z if tip_side else 0.0
                 state[S_TIP_V] = state[S_TIP_VM] = -zd if tip_side else 0.0
@@ -479,69 +513,89 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
                     for i in range(n_filt):
                         filt_x[0, i] = filt_xss[i] * state[S_DRIFT]
                         filt_x[1, i] = filt_xss[i] * z
-            st_prev, z_prev = state[S_ST_PREV], state[S_Z_PREV]
-            zd0_dt, zd1_dt = state[S_ZD_PREV] * dt, zd * dt
+            st_prev = state[S_ST_PREV]
             contact = False
             force = 0.0
             h = 0.0
-            x1 = state[S_TIP_X]
+            x0, xm = state[S_TIP_X], state[S_TIP_XM]  # tip history, locals in the loop
+            v0, vm = state[S_TIP_V], state[S_TIP_VM]
+            x1 = x0
             bj = 0.0
+            drift = state[S_DRIFT]
+            u0 = state[S_FU0]
+            if filtered:
+                for i in range(n_filt):
+                    fa[i] = filt_wd[0, i] * u0  # input-driven part of the filter state
+            f_th = 0.0
+            left = 0  # sub-steps the current thermal-force draw still holds
+            col = 5
             for j in range(n_sub):
                 th = (j + 1.0) / n_sub
-                th2 = th * th
-                th3 = th2 * th
-                zj = ((2.0 * th3 - 3.0 * th2 + 1.0) * z_prev + (th3 - 2.0 * th2 + th) * zd0_dt
-                      + (3.0 * th2 - 2.0 * th3) * z + (th3 - th2) * zd1_dt)
+                zj = zsub[j]
                 stj = st_prev + th * (st_now - st_prev)
                 if tip_side:
                     sj = stj
                     bj = -zj
                 else:
                     sj = stj + zj
-                x0, xm = state[S_TIP_X], state[S_TIP_XM]
-                v0, vm = state[S_TIP_V], state[S_TIP_VM]
+                if left == 0:
+                    f_th = thermal * noise[n, col]
+                    col += 1
+                    left = hold
+                left -= 1
                 bx = (4.0 * x0 - xm) * half_inv_h
                 bv = (4.0 * v0 - vm) * half_inv_h
-                rhs = (k * bj + thermal * noise[n, 5 + j] + mass * (alpha * bx + bv)
-                       + damp * bx)
-                s_eff0 = sj - rhs / k_eff
-                f_j, h_j, c_j = _contact_general(s_eff0 + adh_shift, s_eff0, k_eff, shape, c1,
-                                                 tip_r, jeff_sub, adhesion, sub_a, sub_b, sub_c,
-                                                 prony_j, prony_x, state)
-                x1 = (rhs + f_j) / k_eff
+                rhs = k * bj + f_th + mass * (alpha * bx + bv) + damp * bx
+                s_eff0 = sj - rhs * inv_k_eff
+                if s_eff0 > 0.0 or state[S_CONTACT] != 0.0:
+                    f_j, h_j, c_j = _contact_general(s_eff0 + adh_shift, s_eff0, k_eff, shape,
+                                                     c1, tip_r, jeff_sub, adhesion, sub_a, sub_b,
+                                                     sub_c, prony_j, prony_x, state)
+                else:  # cannot touch: _contact_general's result, without its solver code
+                    _contact_none(sub_a, sub_b, sub_c, prony_x, state)
+                    f_j, h_j, c_j = 0.0, 0.0, False
+                x1 = (rhs + f_j) * inv_k_eff
                 v1 = alpha * x1 - bx
-                state[S_TIP_XM], state[S_TIP_X] = x0, x1
-                state[S_TIP_VM], state[S_TIP_V] = v0, v1
+                xm, x0 = x0, x1
+                vm, v0 = v0, v1
                 if c_j:
                     contact = True
                 force, h = f_j, h_j
                 if filtered:
-                    # deflection channel: its input depends on the dynamics, stepped per
+                    # deflection channel: its input depends on the dynamics, accumulated per
                     # sub-step; its output is read at the sample instant only
-                    u_d = x1 - bj + state[S_DRIFT]
-                    u0 = state[S_FU0]
+                    u_d = x1 - bj + drift
                     for i in range(n_filt):
-                        scratch[i] = filt_x[0, i]
-                    for i in range(n_filt):
-                        acc = filt_g1[i] * u0 + filt_g2[i] * u_d
-                        for q in range(n_filt):
-                            acc += filt_phi[i, q] * scratch[q]
-                        filt_x[0, i] = acc
-                    state[S_FU0] = u_d
+                        fa[i] += filt_wd[j + 1, i] * u_d
+                    u0 = u_d
+            state[S_TIP_XM], state[S_TIP_X] = xm, x0
+            state[S_TIP_VM], state[S_TIP_V] = vm, v0
             if filtered:
+                state[S_FU0] = u0
                 y_d = 0.0
                 for i in range(n_filt):
-                    y_d += filt_c[i] * filt_x[0, i]
-                herm[0], herm[1], herm[2], herm[3] = z_prev, zd0_dt, z, zd1_dt
+                    fb[i] = filt_x[0, i]
+                for i in range(n_filt):
+                    acc = fa[i]
+                    for q in range(n_filt):
+                        acc += filt_md[i, q] * fb[q]
+                    filt_x[0, i] = acc
+                    y_d += filt_c[i] * acc
+                # z channel: input the piezo's exact path over the sample (zsub)
+                u0z = state[S_FU1]
+                for i in range(n_filt):
+                    fa[i] = filt_wd[0, i] * u0z
+                for j in range(n_sub):
+                    zj = zsub[j]
+                    for i in range(n_filt):
+                        fa[i] += filt_wd[j + 1, i] * zj
                 y_z = 0.0
                 for i in range(n_filt):
-                    scratch[i] = filt_x[1, i]
+                    fb[i] = filt_x[1, i]
                 for i in range(n_filt):
-                    acc = 0.0
+                    acc = fa[i]
                     for q in range(n_filt):
-                        acc += filt_m[i, q] * scratch[q]
-                    for q in range(4):
-                        acc += filt_bz[i, q] * herm[q]
+                        acc += filt_md[i, q] * fb[q]
                     filt_x[1, i] = acc
                     y_z += filt_c[i] * acc
                 state[S_FU1] = z

@@ -33,11 +33,22 @@ P_ZSENSOR_GAIN, P_ZSENSOR_NOISE = 18, 19
 P_OSCILLATOR, P_ACTUATES_TIP, P_SHAPE, P_TIP_RADIUS, P_ADHESION = 20, 21, 22, 23, 24
 P_SUBSTEPS, P_MASS, P_DAMPING, P_THERMAL_FORCE, P_JEFF_SUB, P_FILTER = 25, 26, 27, 28, 29, 30
 P_SUBSTEP_DT = 31
-N_SCALARS = 32
+# BDF2 mass and damping fitted so the scheme's free oscillator has the exact poles, and the
+# number of sub-steps the thermal force is held over (one standard normal per group)
+P_MASS_BDF, P_DAMPING_BDF, P_THERMAL_HOLD = 32, 33, 34
+N_SCALARS = 35
+# the scalar vector is followed by the piezo table: for each oscillator sub-step j and piezo
+# mode m, (A0, A1, C) with the piezo z at the sub-step end = sum_m A0 p0_m + A1 p1_m + C u
+# (p the mode state at the sample's end, u the input held over the sample), see piezo_substeps
+P_PIEZO_TABLE = N_SCALARS
 SHAPES = {"paraboloid": 0, "sphere": 1, "cone": 2}
 FILTER_ORDER = 4  # the AI anti-alias filter: Butterworth of this order
 # oscillator sub-steps: the free resonance advances at most this many radians per sub-step
-SUBSTEP_PHASE = 0.04
+# (20 sub-steps at 10 kHz, 50 kS/s)
+SUBSTEP_PHASE = 0.063
+# the thermal force is held over equal sub-step groups of at most this duration (s): white
+# far above every resonance of the tip (sinc^2 roll-off < 4e-4 at 14 kHz)
+THERMAL_HOLD = 2.5e-6
 
 
 @dataclass(frozen=True)
@@ -159,7 +170,7 @@ def _operator_opening(x: np.ndarray, a: float, r: float) -> np.ndarray:
 class PlantParams:
     """Everything the kernel needs, as arrays. Build with `plant_params(config, site)`."""
 
-    scalars: np.ndarray  # float64[N_SCALARS], indices P_*
+    scalars: np.ndarray  # float64[N_SCALARS], indices P_*, then the piezo table (P_PIEZO_TABLE)
     hyst_r: np.ndarray  # play thresholds, m
     hyst_w: np.ndarray  # play weights
     mode_phi: np.ndarray  # (M, 2, 2)
@@ -188,8 +199,12 @@ class PlantParams:
 
     @property
     def thermal_channels(self) -> int:
-        """Standard normals per sample for the oscillator's thermal force (one per sub-step)."""
-        return int(self.scalars[P_SUBSTEPS]) if self.scalars[P_OSCILLATOR] else 0
+        """Standard normals per sample for the oscillator's thermal force (one per group of
+        P_THERMAL_HOLD sub-steps)."""
+        if not self.scalars[P_OSCILLATOR]:
+            return 0
+        hold = int(self.scalars[P_THERMAL_HOLD])
+        return (int(self.scalars[P_SUBSTEPS]) + hold - 1) // hold
 
 
 def plant_params(config: Config, site: str) -> PlantParams:
@@ -250,22 +265,107 @@ def plant_params(config: Config, site: str) -> PlantParams:
     n_sub = max(1, int(np.ceil(w0 * dt / SUBSTEP_PHASE))) if s[P_OSCILLATOR] else 1
     hs = dt / n_sub
     s[P_SUBSTEPS], s[P_MASS], s[P_DAMPING], s[P_SUBSTEP_DT] = n_sub, mass, damping, hs
-    # white force of two-sided PSD 2 kT c, held over a sub-step: variance 2 kT c / hs
-    s[P_THERMAL_FORCE] = np.sqrt(2 * BOLTZMANN * config["cantilever.temperature"] * damping / hs)
+    s[P_MASS_BDF], s[P_DAMPING_BDF] = bdf2_fitted_inertia(mass, damping, k, hs)
+    # the largest divisor of the sub-step count within THERMAL_HOLD: equal groups
+    hold = max(d for d in range(1, n_sub + 1)
+               if n_sub % d == 0 and (d == 1 or d * hs <= THERMAL_HOLD * (1 + 1e-9)))
+    s[P_THERMAL_HOLD] = hold
+    # white force of two-sided PSD 2 kT c, held over `hold` sub-steps: variance 2 kT c / (hold hs),
+    # times the correction that makes the scheme's free variance exactly kT / k
+    s[P_THERMAL_FORCE] = np.sqrt(2 * BOLTZMANN * config["cantilever.temperature"] * damping
+                                 / (hold * hs)) * bdf2_thermal_correction(
+        s[P_MASS_BDF], s[P_DAMPING_BDF], k, hs, n_sub, hold, 2 * damping / (hold * hs))
     sa, sb, scc = prony_coefficients(mat.tau_i, hs)
     s[P_JEFF_SUB] = mat.J0 + float(np.sum(mat.Ji * (sb + scc)))
 
     fc = config["daq.ai_filter_hz"]
     s[P_FILTER] = 1.0 if fc > 0 else 0.0
     f_phi, f_g1, f_g2, f_c, f_xss = anti_alias_filter(fc if fc > 0 else 1.0, hs)
+    table = piezo_substeps(freqs, damps, weights, dt, n_sub) if s[P_OSCILLATOR] else np.zeros(0)
     return PlantParams(
-        scalars=s, hyst_r=r, hyst_w=w,
+        scalars=np.concatenate([s, table]), hyst_r=r, hyst_w=w,
         mode_phi=np.array(phis), mode_gamma=np.array(gammas), mode_weight=np.array(weights),
         cant_phi=cant_phi, cant_chol=cant_chol,
         prony_a=a, prony_b=b, prony_c=c, prony_j=mat.Ji.copy(), sample_rate=fs, site=site,
         sub_prony_a=sa, sub_prony_b=sb, sub_prony_c=scc,
         filt_phi=f_phi, filt_g1=f_g1, filt_g2=f_g2, filt_c=f_c, filt_xss=f_xss,
     )
+
+
+def bdf2_fitted_inertia(mass: float, damping: float, k: float, hs: float) -> tuple[float, float]:
+    """Mass (kg) and damping (N s/m) for the BDF2 discretisation of m x'' + c x' + k x = F with
+    step hs (s) such that the scheme's principal roots are exactly exp(lam hs), lam the
+    continuous poles: m' mu^2 + c' mu + k = 0 at mu = (3 - 4/z + 1/z^2) / (2 hs), z = exp(lam hs)
+    (mu is BDF2's derivative operator at z). The static response (k) is untouched, the
+    stiff limit stays L-stable (m' > 0). Overdamped oscillators keep (m, c)."""
+    disc = 4.0 * mass * k - damping**2
+    if disc <= 0.0:
+        return float(mass), float(damping)
+    lam = complex(-0.5 * damping / mass, 0.5 * np.sqrt(disc) / mass)
+    z = np.exp(lam * hs)
+    mu = (3.0 - 4.0 / z + 1.0 / z**2) / (2.0 * hs)
+    m_fit = k / abs(mu) ** 2
+    return float(m_fit), float(-2.0 * mu.real * m_fit)
+
+
+def bdf2_thermal_correction(mass_bdf: float, damping_bdf: float, k: float, hs: float,
+                            n_sub: int, hold: int, force_var_per_kt: float) -> float:
+    """Factor on the thermal force amplitude so that the kernel's free BDF2 tip (mass_bdf kg,
+    damping_bdf N s/m, spring k N/m, sub-step hs s, the force held over `hold` of the n_sub
+    sub-steps of a sample, variance force_var_per_kt * kT per draw) has the stationary
+    deflection variance kT / k at the sample instants, as the continuous oscillator has
+    (equipartition). Without it the scheme's gain to the held force leaves it 0.5-1 % low.
+    Stationary covariance of the sample-to-sample map from the discrete Lyapunov equation."""
+    from scipy.linalg import solve_discrete_lyapunov
+
+    alpha = 1.5 / hs
+    k_eff = mass_bdf * alpha**2 + damping_bdf * alpha + k
+    # state (x, x_prev, v, v_prev) of the kernel's free sub-step (base at rest, no contact)
+    a = np.zeros((4, 4))
+    bx = np.array([4.0, -1.0, 0.0, 0.0]) / (2 * hs)
+    bv = np.array([0.0, 0.0, 4.0, -1.0]) / (2 * hs)
+    a[0] = (mass_bdf * (alpha * bx + bv) + damping_bdf * bx) / k_eff
+    a[1, 0] = 1.0
+    a[2] = alpha * a[0] - bx
+    a[3, 2] = 1.0
+    b = np.array([1.0 / k_eff, 0.0, alpha / k_eff, 0.0])
+    scale = np.array([k_eff, k_eff, k_eff * hs, k_eff * hs])  # O(1) state per unit force
+    a = a * scale[:, None] / scale[None, :]
+    b = b * scale
+    phi = np.eye(4)
+    gain = np.zeros((4, n_sub // hold))
+    for j in range(n_sub):
+        phi = a @ phi
+        gain = a @ gain
+        gain[:, j // hold] += b
+    cov = solve_discrete_lyapunov(phi, gain @ gain.T)  # unit force variance
+    var_per_kt = force_var_per_kt * cov[0, 0] / k_eff**2  # deflection variance / kT
+    return float(np.sqrt(1.0 / (k * var_per_kt)))
+
+
+def piezo_substeps(freqs: list, damps: list, weights: list, dt: float,
+                   n_sub: int) -> np.ndarray:
+    """The piezo's exact position at the end of each oscillator sub-step of a sample (s),
+    as weights on the mode states at the sample's END and the input held over it.
+
+    Mode m (y'' + 2 z w y' + w^2 y = w^2 u, state p = (y, y')) with u held over the sample
+    reaches p1 = Phi p0 + Gamma u; at fraction th of it p(th) = Phi(th - 1) (p1 - Gamma u)
+    + Gamma(th) u. Returned flat, index (j * M + m) * 3: (w_m Phi(th_j - 1)[0, 0],
+    w_m Phi(th_j - 1)[0, 1], w_m (Gamma(th_j) - Phi(th_j - 1) Gamma)[0]), th_j = (j + 1) / S;
+    the last sub-step (th = 1) is (w_m, 0, 0) exactly."""
+    out = np.zeros((n_sub, len(freqs), 3))
+    for m, (f, z, w) in enumerate(zip(freqs, damps, weights, strict=True)):
+        _, gamma = zoh_second_order(f, z, dt)
+        for j in range(n_sub):
+            th = (j + 1) / n_sub
+            if j == n_sub - 1:
+                out[j, m] = (w, 0.0, 0.0)
+                continue
+            om = 2 * np.pi * f
+            back = expm(np.array([[0.0, 1.0], [-(om**2), -2 * z * om]]) * (th - 1.0) * dt)
+            _, gamma_th = zoh_second_order(f, z, th * dt)
+            out[j, m] = (w * back[0, 0], w * back[0, 1], w * (gamma_th - back @ gamma)[0])
+    return out.ravel()
 
 
 def prony_coefficients(tau: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

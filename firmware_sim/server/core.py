@@ -18,6 +18,7 @@ import numpy as np
 
 from firmware_sim.config import Config
 from firmware_sim.engine import Engine
+from firmware_sim.plant.params import FILTER_ORDER
 from firmware_sim.server.faults import FaultInjector
 from spmdaq.protocol import (
     MAX_DATA_SAMPLES,
@@ -175,6 +176,9 @@ class TargetCore:
         self.ao_range = (-config["daq.ao_range"], config["daq.ao_range"])
         self.ai_range = (-config["daq.ai_range"], config["daq.ai_range"])
         self.bits = config["daq.bits"]  # AO and AI resolution, advertised in IDENTIFY
+        # the AI chain's anti-alias filter is a datasheet fact of the DAQ, advertised too
+        self.ai_filter = ((float(config["daq.ai_filter_hz"]), FILTER_ORDER)
+                          if config["daq.ai_filter_hz"] > 0 else (0.0, 0))
         self.block_size = 1000
         self.ai_mask = 1
         # DAQ facts only: the rates the divided base clock produces (nothing about the plant)
@@ -292,7 +296,8 @@ class TargetCore:
         rng = ((self.ao_range[0], self.ao_range[1]),)
         ai_rng = ((self.ai_range[0], self.ai_range[1]),)
         channels = (ChannelInfo(0, ChannelDirection.AO, self.bits, "piezo", rng),
-                    *(ChannelInfo(i, ChannelDirection.AI, self.bits, name, ai_rng)
+                    *(ChannelInfo(i, ChannelDirection.AI, self.bits, name, ai_rng,
+                                  *self.ai_filter)
                       for i, name in enumerate(AI_NAMES)))
         ident = self.identity
         return IdentifyReply(

@@ -15,10 +15,15 @@ card does and this device does too:
   continuous (regeneration disallowed: the host feeds AO as it plays) tasks;
 * AI on the AO sample clock and start trigger; an AI task on its own clock acquires with the AO
   held; AO started by a digital edge on ``/Dev1/PFI0`` (the stage controller's TTL output);
+* the AI anti-alias filter as the channel attributes AI.Lowpass.Enable (0x1802) and
+  AI.Lowpass.CutoffFreq (0x1803), from ``daq.ai_filter_hz`` (read-only);
+* ResetDevice: plant power-cycled (power-up sample rate) and reseeded with the call's
+  ``spmdaq-noise-seed`` metadata (the spmdaq backend's seed), else the configured noise.seed;
 * reads grouped by channel or by scan, timeouts, and errors with DAQmx's documented numbers
   as ``DaqError`` on the client: -200279 (continuous AI read too late: samples overwritten),
   -200284 (read timeout), -200290 (AO ran out of samples with regeneration disallowed),
-  -200560 (wait timeout), -200088 (no such task), -200089, -200170, -200077, -200479, -200524.
+  -200560 (wait timeout), -200088 (no such task), -200089, -200170, -200077, -200479, -200524,
+  -200452 (an AI attribute asked of an AO task).
 
 Every other method of the service answers UNIMPLEMENTED (the base servicer). Volts at this
 boundary are the converter's codes times one LSB (16 bits on the channel range).
@@ -99,9 +104,12 @@ ERRORS = {
     -200560: "Wait Until Done did not indicate that the task was done within the specified "
              "timeout.",
     -200473: "Read cannot be performed when the task is not running or committed.",
+    -200452: "Specified property is not supported by the device or is not applicable to the "
+             "task.",
     -201003: "Device cannot be accessed.",
 }
 
+SEED_METADATA = "spmdaq-noise-seed"  # ResetDevice metadata: the plant's noise seed (emulator)
 DEFAULT_AI_BUFFER = 1 << 20  # samples per channel of a continuous AI task's host buffer
 ATTR = {  # attribute ids this device answers
     "task_name": 0x1276, "channel_names": 0x1273, "num_chans": 0x2181, "task_devices": 0x230E,
@@ -114,6 +122,7 @@ ATTR = {  # attribute ids this device answers
     "in_buf": 0x186C, "out_buf": 0x186D, "product_type": 0x0631, "serial_num": 0x0632,
     "ai_max_rate": 0x298C, "ai_min_rate": 0x298E, "ao_max_rate": 0x2997, "ao_min_rate": 0x2998,
     "dev_names": 0x193B, "ai_phys": 0x231E, "ao_phys": 0x231F,
+    "ai_lowpass_enable": 0x1802, "ai_lowpass_cutoff": 0x1803,  # DAQmx_AI_Lowpass_*
 }
 VERSION_ATTRS = {0x1272: DRIVER_VERSION[0], 0x1923: DRIVER_VERSION[1],
                  0x2F22: DRIVER_VERSION[2]}
@@ -370,13 +379,25 @@ class EmulatedNiDevice(pb_grpc.NiDAQmxServicer):
 
     @_daqmx
     def ResetDevice(self, request, context):
-        """Power-cycle: tasks on the device aborted, plant at rest, noise reseeded."""
+        """Power-cycle: tasks on the device aborted, plant at rest, noise reseeded with the
+        call's ``spmdaq-noise-seed`` metadata (the spmdaq backend's reset seed) or, without
+        it (a plain nidaqmx-python client), the configured `noise.seed`."""
         self._device(request.device_name)
+        seed = self.reset_seed
+        for key, value in context.invocation_metadata() or ():
+            if key == SEED_METADATA:
+                try:
+                    seed = int(value)
+                except ValueError:
+                    raise DaqmxError(-200077, f"{SEED_METADATA}: {value!r} is no integer") \
+                        from None
+                if not 0 <= seed < 2**64:
+                    raise DaqmxError(-200077, f"{SEED_METADATA}: {seed} outside 0..2^64-1")
         with self.lock:
             for task in self.tasks.values():
                 self._stop(task)
             self._freeze_run()
-            self._core(Reset(self.reset_seed))
+            self._core(Reset(seed))
             self._run = None
         return pb.ResetDeviceResponse()
 
@@ -484,11 +505,29 @@ class EmulatedNiDevice(pb_grpc.NiDAQmxServicer):
             raise DaqmxError(-200077, f"Channel attribute 0x{attr:x}")
         return pb.GetChanAttributeInt32Response(value_raw=value)
 
+    def _ai_filter_hz(self, task: _Task, attr: int) -> float:
+        """The AI anti-alias filter's corner (Hz; 0 = none): the emulator's
+        `daq.ai_filter_hz`, the same on every AI channel (a fixed filter, not settable)."""
+        if task.kind != "ai":
+            raise DaqmxError(-200452, f"Property: 0x{attr:x}; the task has no AI channels")
+        return float(self.core.engine.power_up_config["daq.ai_filter_hz"])
+
+    @_daqmx
+    def GetChanAttributeBool(self, request, context):
+        task = self._task(request.task)
+        self._chan_subset(task, request.channel)
+        attr = _enum(request, "attribute")
+        if attr != ATTR["ai_lowpass_enable"]:
+            raise DaqmxError(-200077, f"Channel attribute 0x{attr:x}")
+        return pb.GetChanAttributeBoolResponse(value=self._ai_filter_hz(task, attr) > 0)
+
     @_daqmx
     def GetChanAttributeDouble(self, request, context):
         task = self._task(request.task)
         idx = self._chan_subset(task, request.channel)
         attr = _enum(request, "attribute")
+        if attr == ATTR["ai_lowpass_cutoff"]:
+            return pb.GetChanAttributeDoubleResponse(value=self._ai_filter_hz(task, attr))
         if attr in ATTR["chan_min"]:
             return pb.GetChanAttributeDoubleResponse(value=task.ranges[idx[0]][0])
         if attr in ATTR["chan_max"]:

@@ -329,9 +329,12 @@ def _analyze(sample: SiteData, reference: SiteData, layout: CaptureLayout,
         if snap is not None:  # DMT: the tip snaps in the moment it touches
             zc[name], zc_std[name] = snap
             continue
-        fit = contact_point(z, d, model=model)
+        # an adhesion too small to tell from the retract still leaves a small snap-in step
+        # at the touch: fitted with the onset (within ~1 nm), its depth taken as the
+        # uncertainty floor of the contact
+        fit = contact_point(z, d, model=model, snap=name == "sample")
         zc[name] = fit.contact_z
-        zc_std[name] = contact_point_std(z, d, fit)
+        zc_std[name] = float(np.hypot(contact_point_std(z, d, fit), fit.snap_step))
     spectrum_of = _Spectrum(sample, reference, layout, cal, st, zc["sample"], zc["reference"],
                             adhesion)
     spec, ind, force = spectrum_of(full=True)

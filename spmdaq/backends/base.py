@@ -28,13 +28,19 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ChannelSpec:
-    """One converter channel: id, 'ao' or 'ai', name, resolution and ranges (V)."""
+    """One converter channel: id, 'ao' or 'ai', name, resolution and ranges (V).
+
+    ``filter_hz`` is the corner (Hz) of the channel's anti-alias low-pass and ``filter_order``
+    its order (a Butterworth); both 0 when the channel has none or the target does not say.
+    """
 
     id: int
     direction: str
     name: str
     bits: int
     ranges: tuple[tuple[float, float], ...]
+    filter_hz: float = 0.0
+    filter_order: int = 0
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,14 @@ do in firmware this backend does on the host, and says so:
 * **Latency** is measured at open: a square wave of +-0.1 V (or less, inside the limits)
   around the held AO value on the AO clock, z sensor recorded on the same clock; the first
   sample of the averaged edge response above the noise is ``latency_samples``. Measured, not
-  assumed: a delta-sigma card reports its own filter delay here.
+  assumed: a delta-sigma card reports its own filter delay here. It is the transport delay
+  in whole sample-clock periods, which an analog anti-alias filter does not move: the probe
+  runs at a rate at most half the lowest AI low-pass corner the card reports
+  (``AI.Lowpass.CutoffFreq``), where that filter answers within one period, so its delay
+  (fixed in time, not in samples) does not hide the first responding sample.
+* **AI filter**: each AI channel's ``AI.Lowpass.Enable``/``AI.Lowpass.CutoffFreq`` fill
+  ``ChannelSpec.filter_hz``; DAQmx exposes no filter order, so ``filter_order`` is the URL
+  option ``filter_order=`` (default 4, the emulated device's datasheet value).
 * **Limits** are checked before every write (range and slew, including the step from the
   held value and the wrap step), by the host: an NI card enforces only its converter range.
 * **Deflection abort** is done on the host within one read block (``block_size`` samples):
@@ -26,8 +33,9 @@ do in firmware this backend does on the host, and says so:
   at the offending sample, as with the firmware abort.
 * **Sample counters** are counted by the host (0 after `reset`, one per clocked sample of
   this backend's runs); an NI card has no 64-bit run counter.
-* **reset(seed)** is DAQmx Reset Device. A card has no seed: the emulated NI device reseeds
-  its plant with its configured ``noise.seed``.
+* **reset(seed)** is DAQmx Reset Device. A card has no seed: over gRPC the seed rides along
+  as the call's metadata ``spmdaq-noise-seed``, which NI's server ignores and the emulated
+  NI device reseeds its plant with (as a TCP target does with RESET's seed).
 """
 
 from __future__ import annotations
@@ -71,11 +79,15 @@ from spmdaq.protocol import (
     volts_to_code,
 )
 
-QUERY_KEYS = ("grpc", "ao", "deflection", "zsensor", "can")
+QUERY_KEYS = ("grpc", "ao", "deflection", "zsensor", "can", "filter_order")
+ROLE_DEFAULTS = {"ao": "ao0", "deflection": "ai0", "zsensor": "ai1"}
+SEED_METADATA = "spmdaq-noise-seed"  # gRPC metadata of ResetDevice: the emulated plant's seed
 BITS = 16
 AI_BUFFER = 1 << 20  # samples per channel of the host-side AI buffer (continuous runs)
 MAX_RUN = 1 << 24
 LATENCY_RATE = 50e3  # Hz at which the latency is measured (clamped into the card's range)
+LATENCY_RATE_PER_CORNER = 0.5  # probe rate <= this x the lowest AI low-pass corner (Hz)
+FILTER_ORDER = 4  # order of the AI low-pass when the URL does not say (emulated datasheet)
 WRITE_CHUNK = 1 << 18  # AO samples per write call (2 MB of float64, under gRPC's 4 MB)
 READ_TIMEOUT = 0.25  # s per read call of the reader thread
 ERR_OVERWRITTEN = -200279  # continuous AI read too late: samples overwritten
@@ -112,6 +124,33 @@ def latency_from_edges(drive: np.ndarray, response: np.ndarray, edges: Sequence[
     return int(over[0])
 
 
+def latency_probe_rate(corners_hz: Sequence[float], rate_range: tuple[float, float],
+                       preferred: float = LATENCY_RATE) -> float:
+    """Sample rate (Hz) of the latency probe: `preferred`, lowered to
+    LATENCY_RATE_PER_CORNER x the lowest enabled AI low-pass corner in `corners_hz` (Hz; 0 =
+    no filter), clamped into the card's `rate_range` (Hz). At that rate a Butterworth
+    low-pass answers a step within one sample period, so the first responding sample is
+    the transport delay, not the filter's delay. Pure."""
+    rate = float(preferred)
+    active = [float(c) for c in corners_hz if c > 0]
+    if active:
+        rate = min(rate, LATENCY_RATE_PER_CORNER * min(active))
+    return min(max(rate, rate_range[0]), rate_range[1])
+
+
+def nidaqmx_url(url: str, roles: dict[str, str]) -> str:
+    """`url` with the channel `roles` (ao, deflection, zsensor: terminal names, e.g. ai0)
+    added to its query where the query does not name them: the URL wins, `roles` (e.g.
+    a measurement configuration's [nidaqmx] table) fill in. Pure string work."""
+    parts = urlsplit(url)
+    query = parse_qs(parts.query)
+    extra = [f"{k}={roles[k]}" for k in ROLE_DEFAULTS if k in roles and k not in query]
+    if not extra:
+        return url
+    q = "&".join([parts.query, *extra] if parts.query else extra)
+    return parts._replace(query=q).geturl()
+
+
 def _map_error(exc: Exception, counter: int = 0) -> Exception:
     """A DAQmx/gRPC error as the spmdaq exception the contract names."""
     import grpc
@@ -119,7 +158,9 @@ def _map_error(exc: Exception, counter: int = 0) -> Exception:
 
     if isinstance(exc, DaqError):
         code = exc.error_code
-        text = f"DAQmx error {code}: {str(exc).splitlines()[0]}"
+        lines = [ln.strip() for ln in str(exc).splitlines()
+                 if ln.strip() and not ln.startswith("Status Code")]
+        text = f"DAQmx error {code}: {'; '.join(lines)}"  # one line, with DAQmx's details
         if code == ERR_OVERWRITTEN:
             return StreamOverflowError(text, detail=counter)
         if code in ERR_UNDERRUN:
@@ -139,13 +180,28 @@ class NidaqmxBackend(Backend):
 
     def __init__(self, device: str, *, grpc_target: str | None = None, ao: str = "ao0",
                  deflection: str = "ai0", zsensor: str = "ai1", can: str = "",
-                 timeout: float = 10.0):
+                 timeout: float = 10.0, filter_order: int | str = FILTER_ORDER):
         import nidaqmx
 
         self._nidaqmx = nidaqmx
         self.device = device
         self.grpc_target = grpc_target
         self.roles = {"ao": ao, "deflection": deflection, "zsensor": zsensor}
+        for role, terminal in self.roles.items():
+            kind = "ao" if role == "ao" else "ai"
+            if not (isinstance(terminal, str) and terminal.startswith(kind)
+                    and terminal[2:].isdigit()):
+                raise ValueError(f"nidaqmx:// {role}={terminal!r}: must be a {kind.upper()} "
+                                 f"terminal like {ROLE_DEFAULTS[role]}")
+        if deflection == zsensor:
+            raise ValueError(f"nidaqmx:// deflection and zsensor both name {zsensor!r}")
+        try:
+            self.filter_order = int(filter_order)
+        except (TypeError, ValueError):
+            self.filter_order = -1
+        if not 1 <= self.filter_order <= 16:
+            raise ValueError(f"nidaqmx:// filter_order={filter_order!r}: must be an integer "
+                             "1..16 (the AI low-pass order from the card's datasheet)")
         self.can = can
         self.timeout = timeout
         self._channel = None
@@ -164,6 +220,7 @@ class NidaqmxBackend(Backend):
         self._lost: TargetLost | None = None  # the server went away (seen by any thread)
         self._info: DeviceInfo | None = None
         self._rates: dict[float, float] = {}
+        self.probe_rate = 0.0  # Hz of the latency probe (set by identify)
         self.ao_range = (-10.0, 10.0)
         self.ai_range = (-10.0, 10.0)
         self.limits = Limits(self.ao_range[0], self.ao_range[1], 2 * self.ao_range[1],
@@ -296,12 +353,20 @@ class NidaqmxBackend(Backend):
     def identify(self) -> DeviceInfo:
         with self.lock:
             if self._info is None:
-                latency = self._measure_latency()
+                filters = self._ai_filters()
+                self.probe_rate = latency_probe_rate(list(filters.values()), self._rate_range)
+                latency = self._measure_latency(self.probe_rate)
                 ao, dfl, zs = (self._phys(r) for r in ("ao", "deflection", "zsensor"))
+
+                def ai(i: int, role: str) -> ChannelSpec:
+                    hz = filters[role]
+                    return ChannelSpec(i, "ai", role, BITS, (self.ai_range,), hz,
+                                       self.filter_order if hz > 0 else 0)
+
                 channels = (
                     ChannelSpec(0, "ao", "piezo", BITS, (self.ao_range,)),
-                    ChannelSpec(0, "ai", "deflection", BITS, (self.ai_range,)),
-                    ChannelSpec(1, "ai", "zsensor", BITS, (self.ai_range,)),
+                    ai(0, "deflection"),
+                    ai(1, "zsensor"),
                 )
                 try:
                     driver = ".".join(str(v) for v in self._dev._interpreter.driver_version)
@@ -316,9 +381,33 @@ class NidaqmxBackend(Backend):
                     n_trigger_lines=1, can_endpoint=self.can, channels=channels)
             return self._info
 
-    def _measure_latency(self) -> int:
-        """Play a small square wave around the held value; latency from the z sensor."""
-        rate = min(max(LATENCY_RATE, self._rate_range[0]), self._rate_range[1])
+    def _ai_filters(self) -> dict[str, float]:
+        """Each AI role's low-pass corner (Hz) from DAQmx's AI.Lowpass.Enable and
+        AI.Lowpass.CutoffFreq; 0 when disabled or when the card has no such filter (the
+        attributes are not supported: DAQmx -200452 and kin)."""
+        task = self._new_task("filters")
+        try:
+            roles = ("deflection", "zsensor")
+            self._call(task.ai_channels.add_ai_voltage_chan,
+                       ", ".join(self._phys(r) for r in roles),
+                       min_val=self.ai_range[0], max_val=self.ai_range[1])
+            out = {}
+            for role in roles:
+                chan = task.ai_channels[self._phys(role)]
+                try:  # a DAQmx error here (not a lost server) means the card does not say
+                    on = self._call(lambda c=chan: bool(c.ai_lowpass_enable))
+                    out[role] = (float(self._call(lambda c=chan: c.ai_lowpass_cutoff_freq))
+                                 if on else 0.0)
+                except InternalError:
+                    out[role] = 0.0
+            return out
+        finally:
+            self._tasks.remove(task)
+            task.close()
+
+    def _measure_latency(self, rate: float) -> int:
+        """Play a small square wave around the held value at `rate` (Hz); latency from the
+        z sensor (see `latency_probe_rate` for the choice of rate)."""
         hold = float(code_to_volts(self.hold_code, *self.ao_range, bits=BITS))
         amp = min(0.1, 0.5 * self.limits.ao_slew_v_per_sample)
         up = hold + amp <= self.limits.ao_max_v
@@ -767,12 +856,22 @@ class NidaqmxBackend(Backend):
                 return None
 
     def reset(self, seed: int = 0) -> None:
-        """DAQmx Reset Device; AO back to 0 V, counter 0. `seed` reaches no NI card (the
-        emulated device reseeds with its configured noise.seed)."""
+        """DAQmx Reset Device; AO back to 0 V, counter 0. `seed` reaches no NI card: over
+        gRPC it rides along as the call's metadata ``spmdaq-noise-seed`` (which NI's server
+        ignores and the emulated device reseeds its plant with, as a TCP target does)."""
         self.stop()
         with self.lock:
             self._close_tasks()
-            self._call(self._dev.reset_device)
+            interp = getattr(self._dev, "_interpreter", None)
+            client = getattr(interp, "_client", None)
+            if self._channel is not None and client is not None:
+                from nidaqmx._stubs import nidaqmx_pb2
+
+                self._call(interp._invoke, client.ResetDevice,
+                           nidaqmx_pb2.ResetDeviceRequest(device_name=self.device),
+                           metadata=((SEED_METADATA, str(int(seed))),))
+            else:
+                self._call(self._dev.reset_device)
             self._clear(hold=0)
 
     def close(self) -> None:

@@ -62,7 +62,8 @@ class ProtocolBackend(Backend):
         r = self.client.request(Identify())
         channels = tuple(
             ChannelSpec(c.id, "ao" if c.direction == ChannelDirection.AO else "ai", c.name,
-                        c.bits, tuple(tuple(x) for x in c.ranges)) for c in r.channels)
+                        c.bits, tuple(tuple(x) for x in c.ranges), float(c.filter_hz),
+                        int(c.filter_order)) for c in r.channels)
         return DeviceInfo(r.model, r.serial, r.firmware_version, r.protocol_version,
                           (r.sample_rate_min_hz, r.sample_rate_max_hz), r.latency_samples,
                           r.max_waveform_samples, r.max_capture_samples, r.ai_buffer_samples,

@@ -13,6 +13,8 @@ from numpy.typing import ArrayLike
 __all__ = ["contact_force", "pull_off_force"]
 
 SMOOTH = 9  # samples of the moving average before the minimum is taken
+NOISE_SIGMAS = 5.0  # the smoothed free noise is taken to reach this many sigmas ...
+DIP_OVER_NOISE = 1.5  # ... and a pull-off dip must be this much deeper than that reach
 
 
 def contact_force(applied_force: ArrayLike, adhesion_force: float) -> np.ndarray:
@@ -30,10 +32,13 @@ def pull_off_force(deflection_m: ArrayLike, spring_constant: float, *,
         raise ValueError("a retract curve needs at least 20 points")
     n = max(int(baseline_fraction * d.size), 5)
     base = float(np.median(d[-n:]))
-    noise = 1.4826 * float(np.median(np.abs(d[-n:] - base)))
     # a light moving average keeps the minimum of the noise from deepening the dip
     smooth = np.convolve(d, np.ones(SMOOTH) / SMOOTH, mode="valid")
     depth = base - float(np.min(smooth))
-    # a dip no deeper than the noise is no adhesion
-    return float(spring_constant * depth) if depth > 4 * noise / np.sqrt(SMOOTH) + 2 * noise \
-        else 0.0
+    # a dip no deeper than the smoothed free noise reaches is no adhesion: the threshold is
+    # taken on the smoothed free part itself (a resonant lever's thermal noise is narrow-band,
+    # so the moving average suppresses it far more than white noise)
+    free = smooth[-max(n - SMOOTH, 5):] - base
+    noise = 1.4826 * float(np.median(np.abs(free - np.median(free))))
+    reach = max(float(np.max(np.abs(free))), NOISE_SIGMAS * noise)
+    return float(spring_constant * depth) if depth > DIP_OVER_NOISE * reach else 0.0

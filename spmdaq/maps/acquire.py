@@ -18,7 +18,13 @@ import numpy as np
 from spmdaq.maps.grid import Grid
 from spmdaq.maps.store import INFO_FIELDS, ST_OK, MapReader, MapRecord, MapRecordError
 from spmdaq.plans import broadband as bb
-from spmdaq.plans.map import PIXEL_SITE, MapSetup, broadband_map, map_measurement_config
+from spmdaq.plans.map import (
+    PIXEL_SITE,
+    MapSetup,
+    broadband_map,
+    map_measurement_config,
+    pixel_curve_layout,
+)
 from spmdaq.plans.runner import PlanRunner
 
 
@@ -61,12 +67,16 @@ class MapRunner(PlanRunner):
         lay = setup_.layout
         n_capture = len(setup_.reference["deflection"])
         c = self._cfg["calibration"]
-        n_fc = int(round(c["force_curve_duration"] * self.sample_rate)) + 64
-        # every force curve of the map is the reference's waveform: the same extension
-        fc = self.record.setup_group("reference/approach/force_curve")["attrs"]
+        pix = pixel_curve_layout(self._cfg, lay["latency"])
+        if pix is None:  # an older record: every pixel curve is the reference's waveform
+            n_fc = int(round(c["force_curve_duration"] * self.sample_rate)) + 64
+            fc = self.record.setup_group("reference/approach/force_curve")["attrs"]
+            ext = int(fc["extend_start"]), int(fc["extend_stop"])
+        else:  # every pixel curve is the map's own waveform (fast retract, dwell)
+            n_fc, ext = pix[0] + 64, pix[1:]
         self.record.begin_pixels(n_capture=n_capture, n_fc=n_fc, attrs={
             **{k: int(v) for k, v in lay.items()}, "n_capture": n_capture, "n_fc": n_fc,
-            "fc_extend_start": int(fc["extend_start"]), "fc_extend_stop": int(fc["extend_stop"])})
+            "fc_extend_start": int(ext[0]), "fc_extend_stop": int(ext[1])})
 
     def _do_commit_pixel(self, k: int, arrays: dict, info: dict) -> None:
         n_fc = self.record.file["pixels/fc_z"].shape[1]
@@ -108,7 +118,9 @@ def _open_resumed_device(opts: MapOptions, stored: dict):
     if opts.device or not stored.get("emulator"):
         if not opts.device:
             raise ValueError("the interrupted map ran on an external target: pass --device URL")
-        return spmdaq.open(opts.device)
+        from spmdaq.measure import device_url
+
+        return spmdaq.open(device_url(opts.device, stored.get("measurement") or {}))
     from firmware_sim import Config
     from firmware_sim.config import parse_config
 
@@ -208,6 +220,10 @@ def run_map(opts: MapOptions, *, reporter: Callable[[str, Any], None] | None = N
                                _explicit_keys(opts.config))
     else:
         dev = device
+        if not opts.resume:
+            from spmdaq.measure import apply_device_facts
+
+            apply_device_facts(cfg, dev.info, _explicit_keys(opts.config))
     try:
         # a map sends thousands of stage commands: wait up to 5 s for an ACK (1 s by default),
         # so that a loaded host or bus does not end a long map over one late frame

@@ -12,6 +12,7 @@ same record.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -130,12 +131,13 @@ def _params(cfg: dict) -> dict[str, Any]:
             "normal_load": m["normal_load"], "seed": m["seed"]}
 
 
-def force_curve(site: str, cfg: dict, latency: int) -> Plan:
-    """Retract the sample with the piezo past contact and extend back to the setpoint."""
+def force_curve(site: str, cfg: dict, latency: int, stretch: float = 1.0) -> Plan:
+    """Retract the sample with the piezo past contact and extend back to the setpoint
+    (`stretch` x the configured retract, at the same speed)."""
     c = cfg["calibration"]
     fs = cfg["measure"]["sample_rate"]
-    ao = cal.force_curve_waveform(fs, retract_volts=c["force_curve_retract_volts"],
-                                  duration=c["force_curve_duration"],
+    ao = cal.force_curve_waveform(fs, retract_volts=c["force_curve_retract_volts"] * stretch,
+                                  duration=c["force_curve_duration"] * stretch,
                                   overshoot_volts=c["force_curve_overshoot_volts"],
                                   dwell=c.get("force_curve_dwell", 0.0))
     extend_start = cal.extension_start(ao, latency_samples=latency)
@@ -156,6 +158,20 @@ def approach(site: str, cfg: dict, latency: int, group: str | None = None) -> Pl
                                f"{cfg['measure']['normal_load'] * 1e9:g} nm setpoint within "
                                f"{a['max_travel'] * 1e6:g} um of travel")
     curve = yield from force_curve(site, cfg, latency)
+    # a deep indent (stiff lever, sharp tip, soft sample) may keep the tip in contact over
+    # the whole retract: no free baseline, no contact point. Retract further (same speed)
+    # while the AO range allows.
+    stretch = 1.0
+    while not _has_free_baseline(curve):
+        stretch *= RETRACT_STRETCH
+        volts = cfg["calibration"]["force_curve_retract_volts"] * stretch
+        if volts > -cfg["measure"]["ao_min"]:
+            raise MeasurementError(
+                f"the force curve on {site} never frees the tip, even retracted "
+                f"{volts / RETRACT_STRETCH:g} V: lower measure.normal_load")
+        yield msg("progress", "warning", f"force curve on {site}: the tip stayed in contact; "
+                  f"retracting {volts:g} V")
+        curve = yield from force_curve(site, cfg, latency, stretch)
     curve.group = f"{group}/force_curve"
     yield msg("record", curve.group, {"ao": curve.ao, "z": curve.z,
                                 "deflection": curve.deflection_volts},
@@ -164,6 +180,31 @@ def approach(site: str, cfg: dict, latency: int, group: str | None = None) -> Pl
               units={"ao": "V", "z": "m", "deflection": "V"})
     yield msg("checkpoint", group.replace("/", "_"))
     return curve
+
+
+#: Factor by which `approach` lengthens a force curve that never freed the tip.
+RETRACT_STRETCH = 1.6
+
+
+def _has_free_baseline(curve: ForceCurve) -> bool:
+    """Whether the extension starts out of contact: over its first FREE_FRACTION of z the
+    deflection is flat (slope below FREE_SLOPE of the in-contact slope over its last 30 %)."""
+    ext = curve.extension
+    z, d = curve.z[ext], curve.deflection_volts[ext]
+    if z.size < 50 or not z[-1] > z[0]:
+        return True  # not judged here: the analysis reports a bad curve
+    lo = z <= z[0] + FREE_FRACTION * (z[-1] - z[0])
+    hi = z >= z[-1] - 0.3 * (z[-1] - z[0])
+    if np.count_nonzero(lo) < 10 or np.count_nonzero(hi) < 10:
+        return True
+    s_lo = np.polyfit(z[lo], d[lo], 1)[0]
+    s_hi = np.polyfit(z[hi], d[hi], 1)[0]
+    return not s_hi > 0 or abs(s_lo) < FREE_SLOPE * s_hi
+
+
+#: `_has_free_baseline`: the start of the extension that must be free, and how flat.
+FREE_FRACTION = 0.08
+FREE_SLOPE = 0.15
 
 
 def calibrate(cfg: dict, latency: int, resume: ResumeState | None = None) -> Plan:
@@ -198,7 +239,8 @@ def calibrate(cfg: dict, latency: int, resume: ResumeState | None = None) -> Pla
     d = capture.volts["deflection"] * inv.invols_nm_per_volt * 1e-9
     thermal = cal.thermal_spring_constant(d, fs, c["temperature"],
                                           correction=c["thermal_correction"],
-                                          ai_filter_hz=c.get("ai_filter_hz", 0.0))
+                                          ai_filter_hz=c.get("ai_filter_hz", 0.0),
+                                          ai_filter_order=c.get("ai_filter_order", 4))
     thermal_std = cal.thermal_fit_std(thermal)
     n_inv, r2 = max(getattr(inv, "n_points", 3), 3), min(getattr(inv, "r2", 1.0), 1.0)
     invols_rel = float(np.sqrt(max(1.0 - r2, 0.0) / (max(r2, 1e-12) * (n_inv - 2))))
@@ -261,7 +303,19 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
                 "excitation.rms")
         return z
 
-    if resume.probe is not None:
+    if resume.probe is not None and resume.probe_data is not None:
+        # the learner's prior and per-bin first gains come back from the recorded probe, by
+        # the same functions on the same samples as in the interrupted session
+        response = estimate_frequency_response(
+            resume.probe_data["drive"], resume.probe_data["response"], copies=p["copies"],
+            sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"])
+        choice = choose_alpha(response, zd)
+        alpha, dc_input, dc_gain = choice.alpha_spectrum, choice.dc_input, choice.dc_gain
+        prior = response
+        hold = 0.0
+        yield msg("progress", "step", f"MIIC: going on from recorded trial "
+                  f"{resume.next_iteration - 1} (resumed run)")
+    elif resume.probe is not None:  # a record without the probe's samples
         a = resume.probe
         alpha, dc_input, dc_gain = float(a["alpha"]), float(a["dc_input"]), float(a["dc_gain"])
         prior = None
@@ -286,15 +340,28 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
                   units={"drive": "V", "response": "m"})
         hold = probe[TAIL - 1]
     lim = cfg["measure"]
-    learner = MiicLearner(zd, sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"],
-                          alpha=alpha, dc_input=dc_input, dc_gain=dc_gain,
-                          ao_limits=(lim["ao_min"], lim["ao_max"]),
-                          copies=p["copies"], target_error=mi["target_error"],
-                          max_iterations=mi["max_iterations"],
-                          initial_input=resume.last_drive,
-                          first_iteration=resume.next_iteration, prior=prior)
+
+    def new_learner(initial_input: np.ndarray | None = None,
+                    first_iteration: int = 0) -> MiicLearner:
+        return MiicLearner(zd, sample_rate=p["fs"], cutoff_hz=ex["cutoff_hz"],
+                           alpha=alpha, dc_input=dc_input, dc_gain=dc_gain,
+                           ao_limits=(lim["ao_min"], lim["ao_max"]),
+                           copies=p["copies"], target_error=mi["target_error"],
+                           max_iterations=mi["max_iterations"],
+                           initial_input=initial_input, first_iteration=first_iteration,
+                           prior=prior)
+
+    replay = resume.probe is not None and prior is not None  # fresh, then the record's trials
+    learner = (new_learner() if replay or resume.probe is None else
+               new_learner(resume.last_drive, resume.next_iteration))
     u = learner.first_input()
     verdict = "iteration_limit"
+    if replay:
+        learner, u, done = _replay_trials(learner, u, resume, new_learner)
+        if done is not None:  # the interrupted session had finished learning
+            result.miic_verdict = str(done.verdict)
+            result.drive = learner.best_input
+            return hold
     while True:
         z = yield from measure(u, hold)
         hold = u[TAIL - 1]
@@ -330,6 +397,34 @@ def learn(cfg: dict, calib: Calibration, result: MeasurementResult, latency: int
                   f"spread implies {floor:.2%} in-band error, above the target "
                   f"{mi['target_error']:.2%}; more copies or less noise lower it")
     return hold
+
+
+def _replay_trials(learner: MiicLearner, u: np.ndarray, resume: ResumeState,
+                   new_learner: Callable[..., MiicLearner]):
+    """Feed the recorded trials (drive, response) of an interrupted session through a fresh
+    learner, so that it holds the state it had (gains, secant history, best drive) and the
+    next trial is the one that session would have played. Returns (learner, next drive,
+    the final Step if learning had finished, else None). A record whose trials do not
+    replay (another learner or configuration) goes on from its last drive instead."""
+    trials = resume.miic_trials
+    replays = len(trials) == resume.next_iteration and bool(trials)
+    step = None
+    for trial in trials if replays else ():
+        if not np.array_equal(trial["drive"], u):
+            replays = False
+            break
+        try:
+            step = learner.update(trial["response"])
+        except ValueError:  # not the trials this learner would have made
+            replays = False
+            break
+        if step.done:
+            return learner, u, step
+        u = step.next_input
+    if replays:
+        return learner, u, None
+    warm = new_learner(resume.last_drive, resume.next_iteration)
+    return warm, warm.first_input(), None
 
 
 def play(site: str, cfg: dict, result: MeasurementResult) -> Plan:

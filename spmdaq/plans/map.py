@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from spmdaq import calibration as cal
+from spmdaq.maps.force_curve import pixel_force_curve_waveform
 from spmdaq.maps.grid import Grid
 from spmdaq.maps.store import ST_APPROACH_FAILED, ST_CONTACT_LOST, ST_OK
 from spmdaq.plans import broadband as bb
@@ -62,6 +64,42 @@ def map_measurement_config(cfg: dict) -> dict:
     lo, hi = c["analysis"]["band_hz"]
     c["analysis"]["band_hz"] = [max(lo, 1.0 / m["period"]), hi]
     return c
+
+
+def pixel_waveform(cfg: dict) -> np.ndarray | None:
+    """AO volts (V) of a pixel's force curve: fast retract (`map.force_curve_retract_time`
+    s), `map.force_curve_dwell` s retracted for the surface to recover from its indent, then
+    the extension at the speed of the symmetric `map.force_curve_duration` curve
+    (`spmdaq.maps.force_curve`). None for a record taken before these keys existed (its
+    pixels used the symmetric curve of the calibration table)."""
+    m = cfg["map"]
+    if "force_curve_dwell" not in m:
+        return None
+    return pixel_force_curve_waveform(
+        cfg["measure"]["sample_rate"], retract_volts=m["force_curve_retract_volts"],
+        duration=m["force_curve_duration"], overshoot_volts=m["force_curve_overshoot_volts"],
+        retract_time=m["force_curve_retract_time"], dwell=m["force_curve_dwell"])
+
+
+def pixel_curve_layout(cfg: dict, latency: int) -> tuple[int, int, int] | None:
+    """(samples, extension start, extension stop) of a pixel's force curve capture, or None
+    when the pixels use the reference's symmetric curve (`pixel_waveform` None)."""
+    ao = pixel_waveform(cfg)
+    if ao is None:
+        return None
+    return len(ao), cal.extension_start(ao, latency_samples=latency), int(np.argmax(ao)) + latency
+
+
+def pixel_force_curve(cfg: dict, latency: int) -> Plan:
+    """A pixel's force curve (`pixel_waveform`; the symmetric one for an older record)."""
+    ao = pixel_waveform(cfg)
+    if ao is None:
+        return (yield from bb.force_curve(PIXEL_SITE, cfg, latency))
+    capture = yield msg("run", ao, bb.BOTH)
+    z = capture.volts["zsensor"] * cfg["calibration"]["z_sensor_nm_per_volt"] * 1e-9
+    return bb.ForceCurve(PIXEL_SITE, ao, z, capture.volts["deflection"],
+                         cal.extension_start(ao, latency_samples=latency),
+                         int(np.argmax(ao)) + latency)
 
 
 def site_swap_lift(cfg: dict) -> float:
@@ -111,7 +149,7 @@ def pixel(k: int, grid: Grid, cfg: dict, setup_: MapSetup, latency: int) -> Plan
     if not reached:
         info["status"] = ST_APPROACH_FAILED
     else:
-        curve = yield from bb.force_curve(PIXEL_SITE, cfg, latency)
+        curve = yield from pixel_force_curve(cfg, latency)
         result = bb.MeasurementResult(setup_.calibration, None, drive=setup_.drive,
                                       layout=setup_.layout)
         yield from bb.play(PIXEL_SITE, cfg, result)

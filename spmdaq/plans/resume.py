@@ -22,7 +22,9 @@ class ResumeState:
     attempt: int = 1
     calibration: dict | None = None  # attrs of /calibration
     probe: dict | None = None  # attrs of /miic/probe
+    probe_data: dict | None = None  # its arrays: drive (V) and response (m)
     last_drive: np.ndarray | None = None  # V, the drive of the last recorded trial
+    miic_trials: list[dict] = field(default_factory=list)  # recorded trials: drive, response
     next_iteration: int = 0
     miic_metrics: list[dict] = field(default_factory=list)  # attrs of the recorded trials
     captures: dict[str, dict] = field(default_factory=dict)  # site -> arrays + attrs
@@ -44,7 +46,15 @@ def resume_state(reader) -> ResumeState:
     state.miic_metrics = [dict(reader[g].attrs) for g in iterations]
     if iterations and "miic/probe" in reader:
         state.probe = dict(reader["miic/probe"].attrs)
+        probe = reader["miic/probe"]
+        if "drive" in probe and "response" in probe:
+            state.probe_data = {"drive": np.asarray(probe["drive"]),
+                                "response": np.asarray(probe["response"])}
         state.last_drive = np.asarray(reader[iterations[-1]]["drive"])
+        trials = [reader[g] for g in iterations]
+        if all("drive" in t and "response" in t for t in trials):
+            state.miic_trials = [{"drive": np.asarray(t["drive"]),
+                                  "response": np.asarray(t["response"])} for t in trials]
         state.next_iteration = int(iterations[-1].rsplit("_", 1)[1]) + 1
     for site in ("pdms", "sapphire"):
         if f"capture_{site}" in steps:

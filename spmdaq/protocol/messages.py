@@ -419,13 +419,17 @@ class Identify(_Empty):
 
 @dataclass
 class ChannelInfo:
-    """One channel: ``ranges`` is a tuple of (v_min, v_max) volt pairs (f32 on the wire)."""
+    """One channel: ``ranges`` is a tuple of (v_min, v_max) volt pairs (f32 on the wire);
+    ``filter_hz`` / ``filter_order``: the channel's anti-alias low-pass (Butterworth corner in
+    Hz and order), 0 / 0 when it has none or the target does not know it."""
 
     id: int
     direction: ChannelDirection
     bits: int
     name: str
     ranges: tuple[tuple[float, float], ...]
+    filter_hz: float = 0.0
+    filter_order: int = 0
 
     def __post_init__(self) -> None:
         self.ranges = tuple((float(lo), float(hi)) for lo, hi in self.ranges)
@@ -433,6 +437,7 @@ class ChannelInfo:
 
 _CHANNEL_HEAD = struct.Struct("<BBBB")
 _RANGE = struct.Struct("<ff")
+_FILTER = struct.Struct("<fB")
 
 
 @dataclass
@@ -482,6 +487,7 @@ class IdentifyReply(Message):
             for lo, hi in ch.ranges:
                 out += _RANGE.pack(lo, hi)
             out += _pack_str8(ch.name)
+            out += _FILTER.pack(ch.filter_hz, ch.filter_order)
         return bytes(out)
 
     @classmethod
@@ -495,7 +501,10 @@ class IdentifyReply(Message):
             ch_id, direction, bits, n_ranges = r.take(_CHANNEL_HEAD)
             ranges = tuple(r.take(_RANGE) for _ in range(n_ranges))
             direction = _enum(ChannelDirection, direction, "direction")
-            channels.append(ChannelInfo(ch_id, direction, bits, r.str8(), ranges))
+            name = r.str8()
+            filter_hz, filter_order = r.take(_FILTER)
+            channels.append(ChannelInfo(ch_id, direction, bits, name, ranges,
+                                        filter_hz, filter_order))
         r.end()
         return cls(*head, *texts, channels=tuple(channels))
 

@@ -2,11 +2,12 @@
 
 Prints, in one run:
 - simulated samples per second of the full plant (freerun, one core), default (the realistic
-  bench) and the seed's idealisation (configs/seed_ideal.toml), next to the pure-Python form
-  of the very same per-sample step (`step_block` and every helper it calls interpreted:
-  `.py_func`), and their ratio;
+  bench; in contact, and out of contact) and the seed's idealisation (configs/seed_ideal.toml),
+  next to the pure-Python form of the very same per-sample step (`step_block` and every helper
+  it calls interpreted: `.py_func`), and their ratio;
 - a realtime run at 100 kS/s in the target process: overruns and task execution time (TET);
-- the realtime check at the default 50 kS/s: zero overruns over 2 s (exit status 1 if not).
+- the realtime check at the default 50 kS/s: zero overruns over 2 s, free and in contact with
+  the PDMS surface under broadband drive (exit status 1 if not).
 
     python tools/bench/emulator.py [--realtime-seconds 30] [--rate 100e3]
 """
@@ -75,6 +76,10 @@ def main() -> None:
           f"{compiled_cpu:,.0f} | {compiled_cpu / pure_cpu:,.0f}x |")
     print(f"\ncompiled plant = {compiled / fs_rate:.1f}x real time at {fs_rate / 1e3:g} kS/s "
           f"(wall), {compiled_cpu / fs_rate:.1f}x per CPU second")
+    # out of contact (force curves, approach, lift between map pixels): the solver-free path
+    free, free_cpu = samples_per_second(config, 1_000_000, block, offset=-2.0)
+    print(f"compiled plant out of contact (AO -2 V): {free:,.0f} samples/s (wall), "
+          f"{free_cpu:,.0f} (CPU)")
 
     # the seed's idealisation (quasi-static, paraboloid: the lean _step_ideal loop), same
     # comparison; the default above is the realistic bench (oscillator sub-steps, sphere, DMT)
@@ -123,7 +128,21 @@ def main() -> None:
     print(f"\nrealtime check at {fs_rate / 1e3:g} kS/s, 2 s: {tm['overruns']} overruns, TET max "
           f"{tm['tet_max'] / tm['block_period']:.3f} of the period, wall / sample time "
           f"{wall / 2:.4f}: {'PASS' if ok else 'FAIL'}")
-    if not ok:
+
+    # the same in contact (the costly path): approach the PDMS surface in real time, then 2 s
+    # of broadband drive pressing on it; the stats are the engine's, approach included
+    with TargetProcess(config, clock="realtime", timeout=120) as target:
+        target.call("move_stage_z", -config["samples.pdms.surface_height"] + 1e-6,
+                    stop_volts=0.05)
+        out = target.call("run_finite", broadband_drive(int(2 * fs_rate)) - 1.5 + 0.3)
+    tm = out["timing"]
+    contact = float(np.mean(out["indentation"] > 0))
+    ok_c = tm["overruns"] == 0 and tm["tet_max"] < tm["block_period"]
+    print(f"realtime check in contact at {fs_rate / 1e3:g} kS/s, 2 s ({contact:.0%} of samples "
+          f"in contact): {tm['overruns']} overruns, TET mean {tm['tet_mean'] * 1e6:.0f} us, "
+          f"max {tm['tet_max'] / tm['block_period']:.3f} of the period: "
+          f"{'PASS' if ok_c else 'FAIL'}")
+    if not (ok and ok_c):
         sys.exit(1)
 
 

@@ -34,11 +34,18 @@ from spmdaq.maps.grid import Grid, parse_grid, parse_size  # noqa: E402
 from spmdaq.maps.store import MapReader  # noqa: E402
 
 
-def prony_creep(table: dict, t: np.ndarray) -> np.ndarray:
-    """J(t) = J0 + sum Ji exp(-t/tau_i) (1/Pa) of a config table."""
-    t = np.asarray(t)[:, None]
-    return table["J0"] + np.sum(np.array(table.get("Ji", [])) *
-                                np.exp(-t / np.array(table.get("tau_i", []) or [1.0])), axis=1)
+def site_creep(config: dict, name: str, t: np.ndarray) -> np.ndarray:
+    """Truth J(t) (1/Pa) of the emulator's [samples.<name>] table (the file's tables over the
+    emulator defaults, so a default table such as `pdms` or a KWW model works too): emulator
+    truth, for scoring only."""
+    from firmware_sim.config import parse_config
+    from firmware_sim.plant.params import site_material
+    from spmdaq.measure_config import parse_measure_config
+
+    m = site_material(parse_config(parse_measure_config(config)[1]), name)
+    t = np.asarray(t, dtype=float)[:, None]
+    return m.J0 + np.sum(np.asarray(m.Ji)[None, :] * np.exp(-t / np.asarray(m.tau_i)[None, :]),
+                         axis=1)
 
 
 def truth_inside(grid: Grid, inclusions: list) -> tuple[np.ndarray, np.ndarray]:
@@ -65,7 +72,7 @@ def score(out: dict, config: dict, site: str, grid: Grid) -> dict:
     t = np.array(out["phases"]["t"])
     errs = []
     for i, name in enumerate((s["matrix"], s["inclusion"])):
-        truth = prony_creep(config["samples"][name], t)
+        truth = site_creep(config, name, t)
         errs.append(float(np.max(np.abs(np.array(out["phases"]["J"][i]) / truth - 1))))
     return {"labels_right": float(right.sum() / interior.sum()),
             "interior_pixels": int(interior.sum()), "phase_J_max_rel_err": errs}
