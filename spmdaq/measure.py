@@ -294,7 +294,9 @@ def run_measurement(opts: MeasureOptions, *, reporter: Callable[[str, Any], None
         if owned:
             dev.close()
     if opts.json:
-        Path(opts.json).write_text(json.dumps(out, indent=2, default=_json_default))
+        from spmdaq.record import json_default
+
+        Path(opts.json).write_text(json.dumps(out, indent=2, default=json_default))
     return out
 
 
@@ -338,10 +340,3 @@ def _analyze(record, result: MeasurementResult, cfg: dict, reporter) -> dict[str
     """The viscoelastic analysis of the two captures (recorded, and its JSON fields)."""
     return analyze_result(result, cfg, record=record, reporter=reporter)
 
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")

@@ -218,10 +218,14 @@ def load_measure_config(path: str | Path | None = None) -> tuple[dict[str, dict[
     """Defaults, or the defaults overridden by the TOML file at `path`."""
     if path is None:
         return parse_measure_config({})
+    return parse_measure_config(read_toml(path))
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The tables of the TOML file at `path`; MeasureConfigError if unreadable or not TOML."""
     try:
-        tables = tomllib.loads(Path(path).read_text())
+        return tomllib.loads(Path(path).read_text())
     except OSError as exc:
         raise MeasureConfigError(f"cannot read config file {path}: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise MeasureConfigError(f"config file {path} is not valid TOML: {exc}") from exc
-    return parse_measure_config(tables)

@@ -103,7 +103,8 @@ def _parse_time(text: str | None) -> _dt.datetime | None:
 # ------------------------------------------------------------------------ value conversion
 
 
-def _json_default(obj: Any) -> Any:
+def json_default(obj: Any) -> Any:
+    """`json.dumps(default=...)` for numpy scalars and arrays, paths, dates and sets."""
     if isinstance(obj, np.generic):
         if np.iscomplexobj(obj):
             raise TypeError("complex values are not JSON: store them with write_arrays")
@@ -123,7 +124,7 @@ def _json_default(obj: Any) -> Any:
 
 def _to_json(obj: Any, what: str) -> str:
     try:
-        return json.dumps(obj, default=_json_default, ensure_ascii=False)
+        return json.dumps(obj, default=json_default, ensure_ascii=False)
     except (TypeError, ValueError) as exc:
         raise RecordError(f"{what}: {exc}") from exc
 

@@ -175,17 +175,9 @@ def analysis_overrides(path) -> dict[str, dict[str, Any]]:
     """The [analysis] and [calibration] keys a TOML file sets, checked like
     `spmdaq measure --config` (MeasureConfigError naming the key); other tables are ignored
     (a measurement config file may be passed whole)."""
-    import tomllib
-    from pathlib import Path
+    from spmdaq.measure_config import parse_measure_config, read_toml
 
-    from spmdaq.measure_config import MeasureConfigError, parse_measure_config
-
-    try:
-        tables = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise MeasureConfigError(f"cannot read config file {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise MeasureConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+    tables = read_toml(path)
     chosen = {t: tables[t] for t in ("analysis", "calibration") if isinstance(tables.get(t),
                                                                               dict)}
     checked, _ = parse_measure_config(chosen)

@@ -35,6 +35,7 @@ import h5py
 import numpy as np
 
 from spmdaq.maps.grid import Grid
+from spmdaq.record import json_default
 
 FORMAT = "spmdaq-map"
 FORMAT_VERSION = 1
@@ -53,14 +54,6 @@ class MapRecordError(RuntimeError):
 
 def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
 def is_map_record(path: str | os.PathLike) -> bool:
@@ -106,7 +99,7 @@ class MapRecord:
                 f.attrs["site"] = site
                 f.attrs["created"] = _now()
                 f.attrs["setup_done"] = False
-                f.create_dataset("config", data=json.dumps(config, default=_json_default))
+                f.create_dataset("config", data=json.dumps(config, default=json_default))
             os.replace(tmp, p)
             f = h5py.File(p, "r+")
         except BaseException:
@@ -196,14 +189,14 @@ class MapRecord:
                 ds.attrs["units"] = units[key]
         for key, value in (attrs or {}).items():
             g.attrs[key] = value if isinstance(value, str | int | float | bool) else json.dumps(
-                value, default=_json_default)
+                value, default=json_default)
         self._f.flush()
 
     def write_json(self, group: str, name: str, obj: Any) -> None:
         g = self._f.require_group(group)
         if name in g:
             del g[name]
-        g.create_dataset(name, data=json.dumps(obj, default=_json_default))
+        g.create_dataset(name, data=json.dumps(obj, default=json_default))
         self._f.flush()
 
     def complete_step(self, name: str, info: dict | None = None) -> None:
@@ -228,7 +221,7 @@ class MapRecord:
         done[n - 1] = 0
         for key, value in attrs.items():
             g.attrs[key] = value if isinstance(value, str | int | float | bool) else json.dumps(
-                value, default=_json_default)
+                value, default=json_default)
         self._f.attrs["setup_done"] = True
         self._f.flush()
 
