@@ -532,8 +532,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="replace an existing file at --out (refused without it)")
     mp.add_argument("--seed", type=int, help="excitation and emulator noise seed")
     mp.set_defaults(func=_cmd_map)
-    ana = sub.add_parser("analyze", help="re-analyse a stored run or map record offline")
-    ana.add_argument("record", metavar="run.h5")
+    ana = sub.add_parser("analyze", help="re-analyse a stored run or map record offline, or "
+                         "analyse a vendor file (JPK, Asylum, AFM Workshop, NT-MDT, "
+                         "afmformats; docs/formats.md)")
+    ana.add_argument("record", metavar="FILE",
+                     help="a run record, a map record, or a vendor file (.jpk-force, "
+                          ".jpk-force-map, .jpk-qi-data, .jpk-qi-series, .ibw, .csv, .txt, "
+                          "afmformats .h5)")
     ana.add_argument("--scheduler", metavar="ADDRESS",
                      help="map records: a dask.distributed scheduler address (default: Dask's "
                      "threaded scheduler in this process)")
@@ -549,8 +554,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_analyze_flags(ana)  # vendor files (docs/formats.md)
     ana.set_defaults(func=_cmd_analyze)
     add_export_parser(sub).set_defaults(func=_cmd_export)
-    plo = sub.add_parser("plot", help="figures of a run record (the seed's Figs. 2-4 and more)")
-    plo.add_argument("record", metavar="run.h5")
+    plo = sub.add_parser("plot", help="figures of a run record (the seed's Figs. 2-4 and "
+                         "more), of a map record, or of a vendor file's analysis")
+    plo.add_argument("record", metavar="FILE",
+                     help="a run record, an analysed map record, or a vendor file")
     plo.add_argument("--out", metavar="DIR", default="figures", help="output directory")
     plo.add_argument("--config", metavar="FILE", help="vendor files: TOML with [analysis]")
     from spmdaq.formats.cli import add_vendor_flags

@@ -2,9 +2,10 @@
 
 The engine may compute AO blocks ahead (`engine.max_lead_blocks`), but no AI sample reaches
 anyone before the end of the block period in which it is acquired, and a T-second run ends
-no earlier than T after its start trigger, over every transport. These are lower bounds, a
-correctness property (a card cannot deliver a sample before its clock edge); how close to T a
-run returns is a number for `tools/bench/transport.py --finite`, not a test.
+no earlier than T after its start trigger, over every transport (emu, TCP, pty, NI gRPC).
+These are lower bounds, a correctness property (a card cannot deliver a sample before its
+clock edge); how close to T a run returns is a number for `tools/bench/transport.py
+--finite`, not a test.
 """
 
 from __future__ import annotations
@@ -193,3 +194,30 @@ def test_stream_samples_arrive_no_earlier_than_acquired(emulated):
     assert got == 40_000
     for t, n in seen:
         assert n / RATE <= t
+
+
+def test_finite_runs_over_the_emulated_ni_card_return_no_earlier_than_their_duration(emulated):
+    """The NI gRPC transport: a plain nidaqmx-python finite AI task (`wait_until_done`, the
+    case that used to return after 0.11 s of a 1 s run) and the spmdaq nidaqmx:// backend."""
+    nidaqmx = pytest.importorskip("nidaqmx")
+    from nidaqmx.constants import AcquisitionType
+
+    from spmdaq.backends.nidaqmx import grpc_session
+
+    with emulated("--nidaqmx-grpc", "127.0.0.1:0", "--clock", "realtime") as (url, _):
+        for seconds in (0.5, 1.0):
+            elapsed, _, captured = _finite_run(url, seconds)
+            assert captured == int(round(seconds * RATE))
+            assert elapsed >= seconds
+        with grpc_session(url.split("grpc=", 1)[1]), nidaqmx.Task() as ai:
+            n = int(RATE)  # 1 s
+            ai.ai_channels.add_ai_voltage_chan("Dev1/ai0")
+            ai.timing.cfg_samp_clk_timing(RATE, sample_mode=AcquisitionType.FINITE,
+                                          samps_per_chan=n)
+            t0 = time.perf_counter()
+            ai.start()
+            ai.wait_until_done(timeout=60.0)
+            elapsed = time.perf_counter() - t0
+            data = ai.read(number_of_samples_per_channel=n, timeout=10.0)
+        assert len(data) == n
+        assert elapsed >= n / RATE

@@ -304,7 +304,10 @@ KEYS = ["seed", "sample_rate", "max_iterations", "target_error", "duration", "co
         "cutoff_hz", "band_hz", "prony_terms", "tip_radius", "skip", "spring_constant",
         "resonance_hz", "die_at_sample", "clock", "pdms", "rate", "x"]
 FILES = ["run.h5", "part.h5", "trunc.h5", "notes.h5", "foreign.h5", "empty.h5", "missing.h5",
-         "adir", "fuzz.toml", "new.h5", "adir/new.h5", "nodir/x.h5", "", "-"]
+         "adir", "fuzz.toml", "new.h5", "adir/new.h5", "nodir/x.h5", "", "-",
+         # vendor files (issue 24): a real JPK curve, a cut one, a cut Igor wave, an NT-MDT
+         # export (no calibration stored), and outputs of export
+         "curve.jpk-force", "cut.jpk-force", "cut.ibw", "nt.txt", "out.gwy", "out.csv"]
 DEAD_URLS = [DEAD, "garbage", "ftp://x", "tcp://", "tcp://127.0.0.1:99999",
              "serial:///nonexistent/tty"]  # not "": that means the embedded emulator
 
@@ -324,13 +327,18 @@ toml_doc = st.one_of(
                  f"[{t}]\n" + "".join(f"{k} = {v}\n" for k, v in kv) for t, kv in tables)),
     st.text(max_size=60))  # anything, mostly not TOML
 token = st.one_of(st.sampled_from(FILES), st.sampled_from(["-3", "0", "1", "nan", "1e309",
-                                                          "-1", "x", "--", "0.05"]),
+                                                          "-1", "x", "--", "0.05", "cone",
+                                                          "gwy", "csv", "gsf", "40e-9+-5%",
+                                                          "force=1e-9", "youngs_modulus"]),
                   st.text(max_size=12))
 FLAGS = {
     "measure": ["--config", "--out", "--json", "--seed", "--max-iterations",
                 "--target-error", "--resume", "--overwrite", "--bogus"],
-    "analyze": ["--json", "--config", "--workers", "--phases", "--bogus"],
-    "plot": ["--out", "--bogus"],
+    "analyze": ["--json", "--config", "--workers", "--phases", "--bogus", "--tip-shape",
+                "--tip-radius", "--tip-half-angle", "--poisson", "--spring-constant",
+                "--invols", "--baseline", "--fit-range", "--out"],
+    "plot": ["--out", "--bogus", "--config", "--tip-radius", "--spring-constant"],
+    "export": ["--format", "--out", "--map", "--bogus"],
     "emulate": ["--config", "--clock", "--serial", "--tcp", "--token", "--advertise"],
     "discover": ["--json", "--bogus"],
     "console": ["--bogus"],
@@ -383,7 +391,7 @@ def argv_strategy(draw) -> list[str]:
         if draw(st.booleans()):
             rest.append(draw(st.sampled_from(FLAGS[verb])))
         rest.append(draw(token))
-    if verb in ("analyze", "plot") and draw(st.booleans()):
+    if verb in ("analyze", "plot", "export") and draw(st.booleans()):
         rest.insert(0, draw(st.sampled_from(FILES)))
     # never a real measurement, a served target or a long listen per example:
     if verb in ("measure", "map", "console"):
@@ -401,8 +409,19 @@ class Fuzz:
     def __init__(self, root: Path):
         self.world = build_world(root)
         self.root = root
+        vendor = Path(__file__).parent / "data" / "vendor"
+        jpk = (vendor / "fmt-jpk-fd_spot3-0192.jpk-force").read_bytes()
+        (root / "curve.jpk-force").write_bytes(jpk)
+        (root / "cut.jpk-force").write_bytes(jpk[: len(jpk) // 2])
+        (root / "cut.ibw").write_bytes(
+            (vendor / "fmt-igor-fd_SiN_FD_plot.ibw").read_bytes()[:20000])
+        shutil.copy(vendor / "fmt-ntmdt-txt-fd_2015_01_17_gel4-0,1_mQ_adh_6B_Curve_DFL_Height_"
+                    "51.txt", root / "nt.txt")
         self.protected = [self.world[k] for k in ("run", "part", "trunc", "text", "foreign",
                                                   "empty")]
+        self.protected += [root / n for n in ("curve.jpk-force", "cut.jpk-force", "cut.ibw",
+                                              "nt.txt")]
+        self.initial = set(root.rglob("*")) | {root / "fuzz.toml"}
         self.before = digest(self.protected)
         self.counts: dict[str, int] = {}
 
@@ -418,10 +437,9 @@ class Fuzz:
             assert lines and lines[-1].strip(), (argv, rc, err)  # the reason is printed
         assert digest(self.protected) == self.before, argv  # no existing record changed
         assert not list(self.root.glob(".*.tmp")) and not list(self.root.glob("*.lock"))
-        for name in ("new.h5", "adir/new.h5", "x", "0", "1", "-1"):
-            p = self.root / name  # fresh outputs (files or figure directories) go again
-            if p.is_dir():
-                shutil.rmtree(p)
+        for p in sorted(set(self.root.rglob("*")) - self.initial, reverse=True):
+            if p.is_dir():  # fresh outputs (files or figure directories) go again
+                shutil.rmtree(p, ignore_errors=True)
             elif p.exists():
                 p.unlink()
         key = argv[0] if argv and argv[0] in FLAGS else "other"
@@ -450,6 +468,30 @@ def test_fuzz_random_toml_and_argv(fuzz, doc, argv):
 @given(doc=toml_doc, argv=argv_strategy())
 def test_fuzz_random_toml_and_argv_soak(fuzz, doc, argv):
     fuzz.check(doc, argv)
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["analyze", "cut.jpk-force"], "cut.jpk-force: not a readable JPK"),
+    (["analyze", "cut.ibw", "--spring-constant", "1"], "cut.ibw: not a readable Asylum"),
+    (["analyze", "nt.txt"], "--spring-constant and --invols"),
+    (["analyze", "curve.jpk-force", "--tip-shape", "bogus"], "--tip-shape 'bogus'"),
+    (["analyze", "curve.jpk-force", "--json", "adir"], "adir exists: not overwritten"),
+    (["analyze", "curve.jpk-force", "--json", "nodir/x.json"], "--json nodir/x.json"),
+    (["analyze", "curve.jpk-force", "--config", "notes.h5"], "--config notes.h5: not TOML"),
+    (["export", "run.h5", "--format", "gwy", "--out", "out.gwy"], "run.h5 is a run record"),
+    (["export", "cut.jpk-force", "--format", "csv", "--out", "out.csv"], "cut.jpk-force"),
+    (["export", "trunc.h5", "--format", "csv", "--out", "out.csv"], "trunc.h5"),
+    (["export", "curve.jpk-force", "--format", "csv", "--out", "run.h5"], "run.h5 exists"),
+    (["export", "curve.jpk-force", "--format", "csv", "--out", "nodir/o.csv"], "nodir"),
+    (["plot", "cut.ibw"], "cut.ibw: not a readable"),
+    (["plot", "nt.txt", "--out", "x"], "--spring-constant and --invols"),
+])
+def test_vendor_files_and_export_fail_in_one_line_without_class_names(tmp_path, argv, needle):
+    """The verbs of issue 24 (vendor files, export) under the fuzz test's rules, on the
+    inputs that reach their own error paths (the random fuzz rarely gets that far)."""
+    Fuzz(tmp_path).check("", argv)
+    rc, _, err = run_cli(argv, tmp_path)
+    assert_one_line_error(rc, err, needle)
 
 
 def test_fuzz_outcomes_cover_every_verb(fuzz):

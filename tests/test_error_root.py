@@ -175,3 +175,51 @@ def test_record_and_config_errors_are_spmdaq_errors(tmp_path):
     assert (err.request, err.value) == ("excitation.cutoff_hz", -3.0)
     bad.write_text("[excitation]\nno_such_key = 1\n")
     assert caught(load_measure_config, bad).request == "excitation.no_such_key"
+
+
+def _exception_classes(*packages):
+    """(class, module name) of every exception class the packages' modules define."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    found = set()
+    for pkg in packages:
+        for mod_info in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+            if mod_info.name.endswith("__main__"):
+                continue
+            try:
+                mod = importlib.import_module(mod_info.name)
+            except ModuleNotFoundError as exc:  # an optional dependency (grpc, nidaqmx)
+                if (exc.name or "").split(".")[0] in ("spmdaq", "firmware_sim"):
+                    raise
+                continue
+            for _, cls in inspect.getmembers(mod, inspect.isclass):
+                if issubclass(cls, BaseException) and cls.__module__ == mod.__name__:
+                    found.add(cls)
+    return found
+
+
+def test_docs_errors_md_lists_the_hierarchy():
+    """docs/errors.md names every error under the root (a protocol error may be named
+    without its "Error" suffix), and every spmdaq exception outside it is one that page
+    explains."""
+    import re
+    import warnings
+
+    import firmware_sim
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "errors.md").read_text()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        classes = _exception_classes(spmdaq, firmware_sim)
+    rooted = {c for c in classes if issubclass(c, spmdaq.SpmdaqError)
+              and not c.__name__.startswith("_")}
+    assert len(rooted) > 40
+    unnamed = sorted(c.__name__ for c in rooted if not re.search(
+        rf"\b({c.__name__}|{c.__name__.removesuffix('Error')})\b", doc))
+    assert unnamed == []
+    outside = sorted(c.__name__ for c in classes - rooted
+                     if c.__module__.startswith("spmdaq.") and not c.__name__.startswith("_"))
+    explained = doc[doc.index("## Outside the root"):]
+    assert outside and all(re.search(rf"`{name}`", explained) for name in outside), outside

@@ -122,6 +122,49 @@ def test_cli_json_of_a_creep_file(tmp_path):
     assert out["model"]["kind"] in ("prony", "kww")
 
 
+def test_cli_of_a_stress_relaxation_file(tmp_path):
+    js = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "-m", "spmdaq", "analyze",
+                        str(DATA / "fmt-jpk-sr_cell1-0008.jpk-force"), "--tip-radius", "10e-6",
+                        "--json", str(js)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    assert "force residual" in r.stdout.splitlines()[-1]
+    out = json.loads(js.read_text())
+    assert out["modality"] == "stress-relaxation"
+    assert set(out["relaxation"]) == {"t", "E", "E_std"}
+    assert out["force_residual"] == out["curves"][0]["force_residual"] < 0.02
+    assert {"t", "J", "J_std"} <= set(out["creep"])
+
+
+def test_vendor_figures_label_their_axes_with_units():
+    # the matplotlib objects (not pixels): units with proper symbols, log axes for the
+    # material functions, the 1-sigma band
+    from spmdaq.formats.plots import vendor_figures
+
+    st = settings_from(None, tip_radius="10e-6")
+    figs, notes = vendor_figures(read_vendor_file(DATA / "fmt-jpk-fd_spot3-0192.jpk-force"), st)
+    assert set(figs) == {"curve_0"} and notes == []
+    ax = figs["curve_0"].axes[0]
+    assert ax.get_xlabel() == "vertical tip position − contact point (µm)"
+    assert ax.get_ylabel() == "force (nN)"
+    assert any(t.get_text().startswith("contact point ") and t.get_text().endswith(" µm")
+               for t in ax.get_legend().get_texts())
+    figs, _ = vendor_figures(read_vendor_file(DATA / CREEP[0]), st)
+    assert set(figs) == {"creep", "dwell"}
+    ax = figs["creep"].axes[0]
+    assert ax.get_ylabel() == "creep compliance J(t) (Pa$^{-1}$)"
+    assert ax.get_xlabel() == "time since contact t (s)"
+    assert ax.get_xscale() == ax.get_yscale() == "log"
+    assert any("1σ uncertainty" in c.get_label() for c in ax.collections)
+    assert figs["dwell"].axes[0].get_ylabel() == "indentation (µm)"
+    figs, _ = vendor_figures(read_vendor_file(DATA / "fmt-jpk-sr_cell1-0008.jpk-force"), st)
+    assert set(figs) == {"relaxation", "dwell"}
+    assert figs["relaxation"].axes[0].get_ylabel() == "relaxation modulus E(t) (Pa)"
+    assert figs["dwell"].axes[0].get_ylabel() == "force (nN)"
+    for fig in figs.values():
+        assert "um" not in " ".join(a.get_xlabel() + a.get_ylabel() for a in fig.axes)
+
+
 def test_plot_draws_a_vendor_dwell_and_curve(tmp_path):
     for name, want in ((CREEP[0], {"creep.png", "dwell.png"}),
                        ("fmt-jpk-fd_spot3-0192.jpk-force", {"curve_0.png"})):
@@ -131,6 +174,8 @@ def test_plot_draws_a_vendor_dwell_and_curve(tmp_path):
         assert r.returncode == 0, r.stderr
         got = {p.name for p in (tmp_path / name).glob("*.png")}
         assert got == want and all((tmp_path / name / g).stat().st_size > 5000 for g in got)
+        # as for run and map records: the files written, one a line
+        assert sorted(r.stdout.split()) == sorted(str(tmp_path / name / g) for g in want)
 
 
 def test_relaxation_to_creep_interconversion_of_a_standard_linear_solid():

@@ -76,6 +76,43 @@ def test_map_pixels_agree_with_nanite(fd_map):
                                           rel=0.02)
 
 
+def test_bad_pixels_get_a_status_and_nan_not_an_abort():
+    from spmdaq.formats.readers import read_vendor_file
+    from spmdaq.formats.settings import settings_from
+    from spmdaq.formats.vendor_maps import analyze_vendor_map
+
+    vf = read_vendor_file(FMAP)
+    lost = vf.curves[1]  # its approach segment missing
+    keep = lost.segment == 1
+    lost.height, lost.force, lost.segment = lost.height[keep], lost.force[keep], lost.segment[keep]
+    lost.time = None if lost.time is None else lost.time[keep]
+    vf.curves[2].force = np.full_like(vf.curves[2].force, np.nan)  # a corrupted pixel
+    out = analyze_vendor_map(vf, settings_from(None, tip_radius="10e-6"), workers=1)
+    assert (out["pixels_ok"], out["pixels_failed"], out["pixels_missing"]) == (2, 2, 96)
+    status = {tuple(c["grid_index"]): c["status"] for c in out["curves"]}
+    assert status[vf.curves[1].grid_index] == "no approach segment"
+    assert status[vf.curves[2].grid_index] != "ok"
+    e = np.array(out["maps"]["youngs_modulus"], dtype=float)
+    for c in vf.curves[1:3]:
+        ix, iy = c.grid_index
+        assert np.isnan(e[iy, ix])
+    assert np.isfinite(e).sum() == 2
+
+
+def test_vendor_map_analysis_reports_progress_per_batch():
+    from spmdaq.formats.readers import read_vendor_file
+    from spmdaq.formats.settings import settings_from
+    from spmdaq.formats.vendor_maps import analyze_vendor_map
+
+    calls: list[tuple[int, int]] = []
+    out = analyze_vendor_map(read_vendor_file(FMAP), settings_from(None, tip_radius="10e-6"),
+                             workers=1, batch=3, progress=lambda d, n: calls.append((d, n)))
+    assert out["pixels_ok"] == 4
+    # two batches (3 + 1 curves), reported as each finishes, in whichever order
+    assert len(calls) == 2 and calls[-1] == (4, 4) and {n for _, n in calls} == {4}
+    assert calls[0][0] in (1, 3)
+
+
 def test_distributed_scheduler_gives_the_same_map(tmp_path):
     from distributed import LocalCluster
 
@@ -98,6 +135,19 @@ def test_plot_draws_the_vendor_map(fd_map, tmp_path):
     assert r.returncode == 0, r.stderr
     pngs = {p.name for p in (tmp_path / "figs").glob("*.png")}
     assert {"map_youngs_modulus.png", "map_contact_point.png", "map_phases.png"} <= pngs
+    # readable titles and units, not field names (matplotlib objects)
+    from spmdaq.maps.plots import map_figures
+
+    figs = map_figures(rec)
+    ax = figs["map_youngs_modulus"].axes[0]
+    assert ax.get_title() == "Young's modulus E (force-curve fit)"
+    assert ax.get_xlabel() == "x (µm)" and figs["map_youngs_modulus"].axes[1].get_ylabel() == "kPa"
+    assert figs["map_fit_residual"].axes[0].get_title() == (
+        "relative residual of the force-curve fit")
+    assert figs["map_youngs_modulus_std"].axes[0].get_title() == (
+        "1σ uncertainty of the Young's modulus E (force-curve fit)")
+    assert figs["map_phases"].axes[0].get_title() == "phases (k-means on log E)"
+    assert "_" not in " ".join(f.axes[0].get_title() for f in figs.values())
 
 
 def _parse_gsf(path):

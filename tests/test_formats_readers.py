@@ -2,6 +2,7 @@
 input (truncated, corrupted, unsupported, missing facts) as one line, never a traceback,
 never writing over an existing output."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -49,6 +50,40 @@ def test_formats_without_calibration_need_the_operators():
         assert vf.curves[0].spring_constant == 0.05 and vf.calibration_source == "operator"
     with pytest.raises(VendorFileError, match="spring constant"):
         read_vendor_file(DATA / "fmt-jpk-fd_single-modified_2023.jpk-force")
+
+
+def test_ntmdt_sensitivity_is_per_na_of_its_deflection_current():
+    # NT-MDT's DFL column is a photodiode current in nA; its sensitivity in nm/nA (Nova
+    # shows the number as nm/V): F = DFL x 1e-9 A/nA x S x k, from the file's own columns
+    import numpy as np
+
+    from spmdaq.formats.analyze import fit_force_curve
+
+    raw = np.loadtxt(NTMDT, converters=lambda t: float(t.replace(",", ".")))
+    vf = read_vendor_file(NTMDT, spring_constant=0.055, sensitivity=61e-9)
+    c = vf.curves[0]
+    assert c.force.max() == pytest.approx(raw[:, 1:].max() * 1e-9 * 61e-9 / 1e-9 * 0.055,
+                                          rel=1e-12)
+    assert c.sensitivity == pytest.approx(61e-9) and vf.deflection_unit == "nA"
+    assert "sensitivity 61 nm/nA (operator)" in vf.summary()
+    # a deflection of tens of nm on a soft gel: E of the order of a kPa, not of a uPa
+    fit = fit_force_curve(c, settings_from(None, tip_radius="10e-6"))
+    assert fit.status == "ok" and 100 < fit.youngs_modulus < 1e4
+
+
+@pytest.mark.parametrize("name", ["fmt-igor-fd_SiN_FD_plot.ibw",
+                                  "fmt-hdf5-fd_version_0.13.3.h5"])
+def test_operator_calibration_replaces_the_files_where_afmformats_refuses(name):
+    # afmformats' Igor and HDF5 readers refuse a k / sensitivity override: spmdaq rescales
+    # the forces itself (F = deflection signal x sensitivity x k)
+    file = read_vendor_file(DATA / name).curves[0]
+    k2 = read_vendor_file(DATA / name, spring_constant=2 * file.spring_constant).curves[0]
+    assert k2.spring_constant == 2 * file.spring_constant
+    assert k2.force == pytest.approx(2 * file.force, rel=1e-12)
+    s3 = read_vendor_file(DATA / name, sensitivity=3 * file.sensitivity)
+    assert s3.curves[0].force == pytest.approx(3 * file.force, rel=1e-12)
+    assert s3.curves[0].height == pytest.approx(file.height, rel=1e-12)
+    assert s3.calibration_source == "file + operator"
 
 
 def test_vendor_h5_is_told_from_spmdaq_records(tmp_path):
@@ -106,9 +141,13 @@ def test_bad_files_are_one_line(tmp_path):
     garbage.write_bytes(bytes(range(256)) * 40)
     empty = tmp_path / "empty.ibw"
     empty.write_bytes(b"")
-    for path in (truncated, garbage, empty):
+    cut_ibw = tmp_path / "cut.ibw"
+    cut_ibw.write_bytes((DATA / "fmt-igor-fd_SiN_FD_plot.ibw").read_bytes()[:20000])
+    for path in (truncated, garbage, empty, cut_ibw):
         line = _one_line(_cli("analyze", path))
         assert line.startswith("spmdaq analyze: ") and path.name in line
+        # afmformats' and Python's exception class names stay out of the line
+        assert not re.search(r"\w+(Error|Exception)\b", line), line
     line = _one_line(_cli("analyze", WORKSHOP))
     assert "--spring-constant" in line and "--invols" in line
     line = _one_line(_cli("analyze", DATA / "fmt-jpk-fd_spot3-0192.jpk-force",
@@ -138,6 +177,12 @@ def test_json_not_left_half_written(tmp_path):
     bad.write_bytes(b"PK\x03\x04 not a zip")
     _one_line(_cli("analyze", bad, "--json", out))
     assert out.read_text() == "keep"
+    # nothing is written over an existing output: a good file's JSON is refused up front
+    line = _one_line(_cli("analyze", DATA / "fmt-jpk-fd_spot3-0192.jpk-force", "--json", out))
+    assert "exists: not overwritten" in line and out.read_text() == "keep"
+    line = _one_line(_cli("analyze", DATA / "fmt-jpk-fd_spot3-0192.jpk-force", "--json",
+                          tmp_path / "nodir" / "x.json"))
+    assert "--json" in line and "x.json" in line and ".tmp" not in line
 
 
 def test_vendor_flags_are_refused_on_spmdaq_records(tmp_path):

@@ -303,3 +303,122 @@ def test_the_analysis_marks_a_drive_limited_result(tmp_path):
     assert mark == {"drive_limited": True, "in_band_error": 0.0365, "reachable_error": 0.0173,
                     "limited_bins": 3, "limited_band_hz": [6090.0, 9200.0]}
     assert drive_mark(False, 0.004, 0.004)["limited_band_hz"] is None
+
+
+def test_a_live_drive_limited_result_carries_the_same_mark_as_its_record(setup, tmp_path):
+    """The analysis JSON of a live measurement (`analyze_result`) marks the limited bins as
+    the record's /miic/limits does (`spmdaq analyze`): both come from one `_limits_report`."""
+    from spmdaq.analysis.pipeline import drive_mark_from_record, drive_mark_from_result
+    from spmdaq.plans.broadband import MeasurementResult, _limits_report
+    from spmdaq.record import RunRecord, open_record
+
+    f, g, zd, _, slew = setup
+    learner = learner_for(zd, slew)
+    _, steps = run(learner, g)
+    assert steps[-1].verdict is Verdict.DRIVE_LIMITED
+    result = MeasurementResult(calibration=None, excitation=None, miic_steps=steps)
+    messages = list(_limits_report(learner, result, learner.limits, str(steps[-1].verdict)))
+    (group, arrays), kw = next((m.args, m.kwargs) for m in messages if m.command == "record")
+    path = tmp_path / "run.h5"
+    rec = RunRecord.create(path, config={"measurement": {}}, seeds={"measure": 0},
+                           device={"url": "emu://"}, software_version="test")
+    rec.write_arrays(group, arrays, attrs=kw["attrs"])
+    rec.finalize()
+    with open_record(path) as reader:
+        from_record = drive_mark_from_record(reader)
+    live = drive_mark_from_result(result)
+    assert live == from_record
+    # independent of both: the bins this test's plant limits, from the last Step
+    limited = f[steps[-1].limited]
+    assert live["drive_limited"] is True and live["limited_bins"] == limited.size > 0
+    assert live["limited_band_hz"] == [limited.min(), limited.max()]
+
+
+# --- the measurement's MIIC plan (spmdaq.plans.broadband.learn) on the notch plant ---------
+
+
+def _learn_on_notch_plant(limits: Limits, rest: float = 10e-9, probe_rms: float = 0.01):
+    """Run the `learn` plan against the notch plant (0.2 s copies at 50 kS/s: one copy is
+    N samples), in contact with deflection `rest` (m) at 0 V (the normal load, 10 nm, is
+    where the approach stopped): every AO waveform the plan asks to play is checked in AO
+    codes as the target checks it (range, slew, the step from the held value); the target
+    reports `limits` in force. Returns (result, messages, error raised or None)."""
+    from types import SimpleNamespace
+
+    from spmdaq.measure.config import load_measure_config
+    from spmdaq.plans.broadband import Calibration, MeasurementResult, learn
+
+    cfg, _ = load_measure_config()
+    cfg["excitation"]["duration"] = N / FS
+    cfg["excitation"]["cutoff_hz"] = CUTOFF
+    cfg["miic"]["probe_rms"] = probe_rms
+    calib = Calibration(0.065, 85.0, "configured")
+    preroll = int(round(cfg["excitation"]["preroll"] * FS))
+    copies = cfg["excitation"]["copies"]
+    _, g = notch_plant()
+    info = SimpleNamespace(channels=[SimpleNamespace(direction="ao", ranges=[(-10.0, 10.0)],
+                                                     bits=16)])
+    result = MeasurementResult(calibration=calib, excitation=None)
+    plan = learn(cfg, calib, result, latency=0)
+    messages, reply, held = [], None, 0.0
+    try:
+        while True:
+            m = plan.send(reply)
+            messages.append(m)
+            reply = None
+            if m.command == "run":
+                ao = m.args[0]
+                codes = volts_to_code(ao, -10.0, 10.0, 16)
+                bad = first_limit_violation(codes, limits, (-10.0, 10.0),
+                                            previous_code=int(volts_to_code(held, -10, 10, 16)))
+                assert bad is None, f"AO sample {bad} ({ao[bad]:.4f} V) breaks {limits}"
+                held = float(ao[-1])
+                volts = np.zeros(ao.size)
+                volts[preroll:preroll + copies * N] = (
+                    rest + play(ao[preroll:preroll + N], g, copies)) / calib.invols
+                reply = SimpleNamespace(volts={"deflection": volts})
+            elif m.command == "status":
+                reply = SimpleNamespace(limits=limits)
+            elif m.command == "identify":
+                reply = info
+    except StopIteration:
+        return result, messages, None
+    except Exception as exc:  # noqa: BLE001 - the caller checks what it was
+        return result, messages, exc
+
+
+def test_the_measurement_plays_only_drives_inside_the_targets_limits(setup):
+    """A slew limit in force on the target (its SET_LIMITS, half the slew the ideal drive
+    needs) binds: the plan never asks to play a waveform outside it, ends `drive_limited`
+    with its record and its warning line, and marks the result."""
+    _, g, _, _, slew = setup
+    limits = Limits(-10.0, 10.0, slew, 8.0)
+    result, messages, error = _learn_on_notch_plant(limits)
+    assert error is None
+    assert result.miic_verdict == "drive_limited" and result.miic_drive_limited
+    runs = [m for m in messages if m.command == "run"]
+    assert len(runs) == 1 + len(result.miic_steps)  # the probe, then every trial
+    records = {m.args[0]: m for m in messages if m.command == "record"}
+    assert "miic/limits" in records
+    attrs = records["miic/limits"].kwargs["attrs"]
+    assert attrs["drive_limited"] and attrs["ao_slew"] == pytest.approx(slew)
+    assert attrs["limited_bins"] == records["miic/limits"].args[1]["frequency"].size > 0
+    warnings = [m.args[1] for m in messages if m.command == "progress"
+                and m.args[0] == "warning"]
+    assert any("MIIC drive-limited" in w and "headroom" in w for w in warnings)
+    assert result.miic_in_band_error > 0.01 and result.miic_reachable_error <= 0.01
+    assert_playable(result.drive, -10.0, 10.0, slew)
+
+
+def test_the_measurement_fails_in_one_line_when_no_drive_can_be_played():
+    """The target's range (+-50 mV) holds the probe but leaves out the drive's DC: the
+    normal load (10 nm) takes 80 mV more than the 6 nm at 0 V. The plan stops with one line
+    before playing any trial past the probe."""
+    from spmdaq.plans.broadband import MeasurementError
+
+    _, messages, error = _learn_on_notch_plant(Limits(-0.05, 0.05, 1.0, 8.0), rest=6e-9,
+                                               probe_rms=0.002)
+    assert isinstance(error, MeasurementError), error
+    assert str(error).startswith("MIIC cannot play any drive inside the AO limits")
+    assert "\n" not in str(error)
+    assert sum(m.command == "run" for m in messages) == 1  # the probe only

@@ -32,7 +32,7 @@ FFT_WORKERS = 2
 __all__ = ["CREEP_POINTS", "CREEP_T_MAX", "CREEP_T_MIN", "PointInputs", "analyze",
            "analyze_result", "calibration_from_attrs", "inputs_from_record",
            "inputs_from_result", "log_bands", "record_analysis", "with_analysis", "drive_mark",
-           "drive_mark_from_record"]
+           "drive_mark_from_record", "drive_mark_from_result"]
 
 SAMPLE, REFERENCE = "pdms", "sapphire"  # the record's site names of the seed's method
 
@@ -216,10 +216,17 @@ def analyze_result(result, cfg: dict, *, record=None, reporter=None) -> dict[str
     if record is not None:
         record_analysis(record, res)
     out = res.as_json()
-    out["drive"] = drive_mark(getattr(result, "miic_drive_limited", False),
-                              getattr(result, "miic_in_band_error", float("nan")),
-                              getattr(result, "miic_reachable_error", float("nan")))
+    out["drive"] = drive_mark_from_result(result)
     return out
+
+
+def drive_mark_from_result(result) -> dict[str, Any]:
+    """`drive_mark` of a live measurement (a MeasurementResult): the same fields as
+    `drive_mark_from_record` gives for its record."""
+    return drive_mark(getattr(result, "miic_drive_limited", False),
+                      getattr(result, "miic_in_band_error", float("nan")),
+                      getattr(result, "miic_reachable_error", float("nan")),
+                      getattr(result, "miic_limited_freq_hz", None))
 
 
 def drive_mark_from_record(reader) -> dict[str, Any] | None:

@@ -33,6 +33,7 @@ from spmdaq.console.errors import ConsoleError, describe
 from spmdaq.console.session import EMU_URL, Session
 from spmdaq.console.state import ConsoleState
 from spmdaq.console.view import render, render_text
+from spmdaq.error_text import scrub, words
 
 REFRESH_HZ = 4.0
 CTRL_C, CTRL_D, CTRL_U = "\x03", "\x04", "\x15"
@@ -90,8 +91,9 @@ class ConsoleApp:
         handler = _LogToConsole(self.session)
         logging.getLogger().addHandler(handler)
         old_showwarning = warnings.showwarning
+        # a library's warning reads as its text (the log line says "warning"), no class name
         warnings.showwarning = lambda message, category, *a, **k: self.session.log(
-            "warning", f"{category.__name__}: {message}")
+            "warning", scrub(str(message)) or words(category.__name__))
         try:
             self._start_input()
             self.session.start()

@@ -63,7 +63,8 @@ def analyze_file(vf: VendorFile, settings: VendorSettings) -> dict[str, Any]:
     }
     if vf.modality != "force-distance":
         first = next((c for c in curves if c.get("status") == "ok"), curves[0])
-        for key in ("creep", "relaxation", "model", "moduli", "prony", "indentation_residual"):
+        for key in ("creep", "relaxation", "model", "moduli", "prony", "indentation_residual",
+                    "creep_residual", "force_residual"):
             if key in first:
                 out[key] = first[key]
     ok = [c for c in curves if c.get("status") == "ok"]

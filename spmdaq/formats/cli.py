@@ -83,12 +83,27 @@ def _print_dwell(out: dict, console) -> None:
             console.print(f"curve {c['index']}: {c['status']}")
             continue
         m = c["moduli"]
+        if "indentation_residual" in c:  # creep: the indentation predicted from the force
+            check = f"indentation residual {c['indentation_residual'] * 100:.2f} % rms"
+        else:  # relaxation: the force predicted from the indentation
+            check = f"force residual {c['force_residual'] * 100:.2f} % rms"
         line = (f"curve {c['index']}: {c['model']['kind']} model, instantaneous modulus "
                 f"{_fmt(m.get('instantaneous'), 1e-3)} +/- "
                 f"{_fmt(m.get('instantaneous_std'), 1e-3, '.2g')} kPa, relaxed "
                 f"{_fmt(m.get('relaxed'), 1e-3)} +/- {_fmt(m.get('relaxed_std'), 1e-3, '.2g')}"
-                f" kPa; indentation residual {c['indentation_residual'] * 100:.2f} % rms")
+                f" kPa; {check}")
         print(line)
+
+
+def _busy(args: argparse.Namespace, what: str):
+    """A spinner with the elapsed time on stderr (a terminal only, not with -q)."""
+    import contextlib
+
+    if getattr(args, "quiet", False) or not sys.stderr.isatty():
+        return contextlib.nullcontext()
+    from rich.console import Console
+
+    return Console(stderr=True).status(f"{what} ...")
 
 
 def _load(args: argparse.Namespace, prog: str):
@@ -109,8 +124,9 @@ def _load(args: argparse.Namespace, prog: str):
         print(f"{prog}: {exc}", file=sys.stderr)
         return None, 2
     try:
-        vf = read_vendor_file(args.record, spring_constant=settings.spring_constant,
-                              sensitivity=settings.invols)
+        with _busy(args, f"reading {args.record}"):  # afmformats takes a while on a big map
+            vf = read_vendor_file(args.record, spring_constant=settings.spring_constant,
+                                  sensitivity=settings.invols)
     except VendorFileError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return None, 1
@@ -122,8 +138,12 @@ def cmd_analyze_vendor(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from spmdaq.formats.analyze import analyze_file
+    from spmdaq.formats.export import json_exists
 
     prog = "spmdaq analyze"
+    if json_exists(getattr(args, "json", None)):  # refused before any work
+        print(f"{prog}: {json_exists(args.json)}", file=sys.stderr)
+        return 1
     vf, settings = _load(args, prog)
     if vf is None:
         return settings
@@ -133,7 +153,8 @@ def cmd_analyze_vendor(args: argparse.Namespace) -> int:
         from spmdaq.formats.vendor_maps import cmd_analyze_vendor_map
 
         return cmd_analyze_vendor_map(args, vf, settings, console)
-    out = analyze_file(vf, settings)
+    with _busy(args, f"fitting {len(vf.curves)} curve(s) of {vf.path.name}"):
+        out = analyze_file(vf, settings)
     if vf.modality == "force-distance":
         _print_fd(out, console)
     else:
@@ -191,5 +212,6 @@ def cmd_plot_vendor(args: argparse.Namespace) -> int:
               f"{vf.path.name} --out map.h5), then plot map.h5", file=sys.stderr)
         return 1
     paths = plot_vendor(vf, settings, args.out)
-    print(f"{len(paths)} figures in {args.out}")
+    for path in paths:  # as for run and map records: the files written, one a line
+        print(path)
     return 0 if paths else 1

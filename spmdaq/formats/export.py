@@ -31,24 +31,38 @@ import numpy as np
 
 from spmdaq.protocol.errors import ConfigurationError
 
-__all__ = ["ExportError", "export_record", "read_gsf", "write_gsf", "write_gwy",
-           "write_json_new"]
+__all__ = ["ExportError", "export_record", "json_exists", "read_gsf", "write_gsf",
+           "write_gwy", "write_json_new"]
 
 
 class ExportError(ConfigurationError):
     """The record cannot be exported as asked (one-line message)."""
 
 
+def json_exists(path: str | None) -> str | None:
+    """Why the JSON output `path` may not be written (it exists), or None."""
+    if path and os.path.lexists(path):
+        return f"{path} exists: not overwritten (give another --json)"
+    return None
+
+
 def write_json_new(path: str, data: Any) -> None:
-    """Write JSON to `path` through a temporary file renamed into place (a failure leaves
-    whatever was there)."""
+    """Write JSON to the new file `path` through a temporary file renamed into place: an
+    existing `path` is never written over, and a failure leaves nothing (ExportError with
+    one line naming `path`)."""
+    from spmdaq.error_text import one_line
     from spmdaq.record import json_default
 
+    if json_exists(path):
+        raise ExportError(json_exists(path))
     tmp = f"{path}.tmp{os.getpid()}"
     try:
         with open(tmp, "w") as fh:
             json.dump(data, fh, indent=2, default=json_default)
         os.replace(tmp, path)
+    except OSError as exc:
+        reason = exc.strerror or one_line(exc)
+        raise ExportError(f"--json {path}: {reason}") from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -279,6 +293,7 @@ def export_record(record: str | os.PathLike, fmt: str, out: str | os.PathLike, *
     except ExportError:
         raise
     except (OSError, KeyError, ValueError, struct.error) as exc:
-        raise ExportError(f"{src}: {type(exc).__name__}: {' '.join(str(exc).split())}"
-                          ) from None
+        from spmdaq.error_text import one_line
+
+        raise ExportError(f"{src}: {one_line(exc)}") from None
     return [f"wrote {p}" for p in written]

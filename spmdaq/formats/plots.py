@@ -3,7 +3,8 @@ directory). Force-distance: each curve's corrected approach against the vertical
 position with the fitted law and the contact point (`curve_<i>.png`, at most MAX_CURVES).
 Dwells: J(t) (creep) or E(t) (relaxation) with its 1-sigma band (`creep.png` /
 `relaxation.png`) and the measured dwell against the one the fitted model predicts from the
-measured input (`dwell.png`)."""
+measured input (`dwell.png`). `vendor_figures` builds them as matplotlib Figures (the tests
+check their labels and units); `plot_vendor` writes them."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from spmdaq.formats.analyze import analyze_curve, fit_force_curve
 from spmdaq.formats.readers import VendorFile
 from spmdaq.formats.settings import VendorSettings
 
-__all__ = ["MAX_CURVES", "plot_vendor"]
+__all__ = ["MAX_CURVES", "plot_vendor", "vendor_figures"]
 
 MAX_CURVES = 4
 
@@ -28,59 +29,49 @@ def _fig():
     return fig, fig.subplots()
 
 
-def plot_vendor(vf: VendorFile, settings: VendorSettings, out_dir: str | Path) -> list[Path]:
-    """Draw the analysis of a (non-map) vendor file; returns the PNG paths written."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths: list[Path] = []
-    if vf.modality == "force-distance":
-        for c in vf.curves[:MAX_CURVES]:
-            fit = fit_force_curve(c, settings)
-            if fit.status != "ok":
-                print(f"spmdaq plot: curve {c.index} not drawn: {fit.status}", file=sys.stderr)
-                continue
-            fig, ax = _fig()
-            z0 = fit.contact_point
-            ax.plot((fit.z - z0) * 1e6, fit.force * 1e9, ".", ms=2, color="0.5",
-                    label="approach (baseline corrected)")
-            w = slice(*fit.window)
-            ax.plot((fit.z[w] - z0) * 1e6, fit.fit * 1e9, color="tab:red",
-                    label=f"{fit.tip_shape}: E = {fit.youngs_modulus / 1e3:.4g} +/- "
-                          f"{fit.youngs_modulus_std / 1e3:.2g} kPa")
-            ax.axvline(0.0, color="k", lw=0.8, ls="--", label=f"contact point "
-                       f"{z0 * 1e6:.4f} um")
-            depth = float(np.max(z0 - fit.z[w]))
-            ax.set_xlim(-1.2 * depth * 1e6, 1.5 * depth * 1e6)
-            ax.set_xlabel("vertical tip position - contact point (um)")
-            ax.set_ylabel("force (nN)")
-            ax.set_title(f"{vf.path.name}, curve {c.index}", fontsize=9)
-            ax.legend(fontsize=8)
-            fig.tight_layout()
-            p = out / f"curve_{c.index}.png"
-            fig.savefig(p)
-            paths.append(p)
-        return paths
-    creep = vf.modality == "creep-compliance"
-    entry = analyze_curve(vf.curves[0], settings)
-    if entry.get("status") != "ok":
-        print(f"spmdaq plot: {vf.path.name}: {entry.get('status')}", file=sys.stderr)
-        return paths
-    key, sym, unit = ("creep", "J", "1/Pa") if creep else ("relaxation", "E", "Pa")
+def _curve_figure(vf: VendorFile, c, fit):
+    fig, ax = _fig()
+    z0 = fit.contact_point
+    ax.plot((fit.z - z0) * 1e6, fit.force * 1e9, ".", ms=2, color="0.5",
+            label="approach (baseline corrected)")
+    w = slice(*fit.window)
+    ax.plot((fit.z[w] - z0) * 1e6, fit.fit * 1e9, color="tab:red",
+            label=f"{fit.tip_shape}: E = {fit.youngs_modulus / 1e3:.4g} ± "
+                  f"{fit.youngs_modulus_std / 1e3:.2g} kPa")
+    ax.axvline(0.0, color="k", lw=0.8, ls="--", label=f"contact point {z0 * 1e6:.4f} µm")
+    depth = float(np.max(z0 - fit.z[w]))
+    ax.set_xlim(-1.2 * depth * 1e6, 1.5 * depth * 1e6)
+    ax.set_xlabel("vertical tip position − contact point (µm)")
+    ax.set_ylabel("force (nN)")
+    ax.set_title(f"{vf.path.name}, curve {c.index}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _material_figure(vf: VendorFile, entry: dict, creep: bool):
+    key, sym = ("creep", "J") if creep else ("relaxation", "E")
     t = np.array(entry[key]["t"])
     v = np.array(entry[key][sym])
     s = np.array(entry[key][f"{sym}_std"])
     fig, ax = _fig()
-    ax.fill_between(t, v - s, v + s, color="tab:blue", alpha=0.25, label="1 sigma")
-    ax.loglog(t, v, color="tab:blue", label=f"{entry['model']['kind']} fit")
-    ax.set_xlabel("time since contact (s)")
-    ax.set_ylabel(f"{sym}(t) ({unit})")
-    ax.set_title(f"{vf.path.name}: {'creep compliance' if creep else 'relaxation modulus'}",
+    if creep:  # as fig4_creep of a broadband record
+        scale, label = 1.0, "creep compliance J(t) (Pa$^{-1}$)"
+    else:
+        scale, label = 1.0, "relaxation modulus E(t) (Pa)"
+    ax.fill_between(t, (v - s) * scale, (v + s) * scale, color="tab:blue", alpha=0.25,
+                    label="1σ uncertainty (fit, contact point, tip, calibration)")
+    ax.loglog(t, v * scale, color="tab:blue", label=f"{entry['model']['kind']} fit")
+    ax.set_xlabel("time since contact t (s)")
+    ax.set_ylabel(label)
+    ax.set_title(f"{vf.path.name}\n{'creep compliance' if creep else 'relaxation modulus'}",
                  fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    p = out / f"{key}.png"
-    fig.savefig(p)
-    paths.append(p)
+    return fig
+
+
+def _dwell_figure(vf: VendorFile, entry: dict, creep: bool):
     d = entry["dwell"]
     fig, ax = _fig()
     tt = np.array(d["t"])
@@ -88,18 +79,52 @@ def plot_vendor(vf: VendorFile, settings: VendorSettings, out_dir: str | Path) -
         ax.plot(tt, np.array(d["indentation"]) * 1e6, ".", ms=2, color="0.4", label="measured")
         ax.plot(tt, np.array(d["predicted_indentation"]) * 1e6, color="tab:red",
                 label=f"predicted from the force (rms {entry['indentation_residual']:.2%})")
-        ax.set_ylabel("indentation (um)")
+        ax.set_ylabel("indentation (µm)")
     else:
         ax.plot(tt, np.array(d["force"]) * 1e9, ".", ms=2, color="0.4", label="measured")
         ax.plot(tt, np.array(d["predicted_force"]) * 1e9, color="tab:red",
                 label=f"predicted from the indentation (rms {entry['force_residual']:.2%})")
         ax.set_ylabel("force (nN)")
     ax.axvline(d["start"], color="k", lw=0.8, ls="--", label="dwell starts")
-    ax.set_xlabel("time since contact (s)")
-    ax.set_title(f"{vf.path.name}: the dwell through the contact law", fontsize=9)
+    ax.set_xlabel("time since contact t (s)")
+    ax.set_title(f"{vf.path.name}\nthe dwell through the contact law", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    p = out / "dwell.png"
-    fig.savefig(p)
-    paths.append(p)
+    return fig
+
+
+def vendor_figures(vf: VendorFile, settings: VendorSettings) -> tuple[dict, list[str]]:
+    """The figures of a (non-map) vendor file, name -> matplotlib Figure (not yet written),
+    and the notes on what could not be drawn (one line each)."""
+    figures: dict = {}
+    notes: list[str] = []
+    if vf.modality == "force-distance":
+        for c in vf.curves[:MAX_CURVES]:
+            fit = fit_force_curve(c, settings)
+            if fit.status != "ok":
+                notes.append(f"curve {c.index} not drawn: {fit.status}")
+                continue
+            figures[f"curve_{c.index}"] = _curve_figure(vf, c, fit)
+        return figures, notes
+    creep = vf.modality == "creep-compliance"
+    entry = analyze_curve(vf.curves[0], settings)
+    if entry.get("status") != "ok":
+        return figures, [f"{vf.path.name}: {entry.get('status')}"]
+    figures["creep" if creep else "relaxation"] = _material_figure(vf, entry, creep)
+    figures["dwell"] = _dwell_figure(vf, entry, creep)
+    return figures, notes
+
+
+def plot_vendor(vf: VendorFile, settings: VendorSettings, out_dir: str | Path) -> list[Path]:
+    """Draw the analysis of a (non-map) vendor file; returns the PNG paths written."""
+    figures, notes = vendor_figures(vf, settings)
+    for note in notes:
+        print(f"spmdaq plot: {note}", file=sys.stderr)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths: list[Path] = []
+    for name, fig in figures.items():
+        p = out / f"{name}.png"
+        fig.savefig(p)
+        paths.append(p)
     return paths

@@ -6,6 +6,10 @@ own `.h5`. Each curve comes with its spring constant (N/m), deflection sensitivi
 segment structure and modality ("force-distance", "creep-compliance", "stress-relaxation").
 What a format does not store (AFM Workshop and NT-MDT: spring constant, sensitivity) must be
 given by the operator; a file that cannot be read raises VendorFileError with one line.
+
+NT-MDT's deflection signal (DFL) is a photodiode current in nA: its sensitivity is in nm/nA
+(Nova shows the number as nm/V), the value the operator gives; a curve's `sensitivity` is
+then in m/nA and the file's `deflection_unit` is "nA" (else "V").
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from numpy.typing import NDArray
 from spmdaq.protocol.errors import ConfigurationError
 
 __all__ = ["SUFFIXES", "Curve", "VendorFile", "VendorFileError", "is_vendor_file",
-           "read_vendor_file"]
+           "meta_override", "read_vendor_file"]
 
 #: file suffix -> (maker, what the format stores about the cantilever)
 SUFFIXES: dict[str, str] = {
@@ -38,6 +42,11 @@ SUFFIXES: dict[str, str] = {
 }
 #: formats whose files lack the spring constant and deflection sensitivity
 NEEDS_CALIBRATION = (".csv", ".txt")
+#: formats whose afmformats reader refuses a spring constant or sensitivity override: the
+#: forces are rescaled here instead (F = deflection signal x sensitivity x k)
+RESCALED_HERE = (".ibw", ".h5")
+#: the unit of the deflection signal its sensitivity refers to (NT-MDT: a current)
+DEFLECTION_UNIT = {".txt": "nA"}
 MODALITIES = ("force-distance", "creep-compliance", "stress-relaxation")
 
 
@@ -89,6 +98,7 @@ class VendorFile:
     grid_size: tuple[float, float] | None = None
     grid_origin: tuple[float, float] | None = None  # m, the grid's lower-left corner
     calibration_source: str = "file"
+    deflection_unit: str = "V"  # the sensitivity is in m per this unit of the signal
 
     @property
     def is_map(self) -> bool:
@@ -103,9 +113,11 @@ class VendorFile:
             nx, ny = self.grid_shape
             lx, ly = self.grid_size or (float("nan"), float("nan"))
             what += f" on a {nx}x{ny} grid ({lx * 1e6:.4g} x {ly * 1e6:.4g} um)"
-        return (f"{self.path.name}: {self.maker}, {what}, {c.segment_count} segments, spring "
-                f"constant {c.spring_constant:.4g} N/m, sensitivity {c.sensitivity * 1e9:.4g} "
-                f"nm/V ({self.calibration_source})")
+        n = c.segment_count
+        return (f"{self.path.name}: {self.maker}, {what}, {n} segment{'s' if n != 1 else ''}, "
+                f"spring constant {c.spring_constant:.4g} N/m, sensitivity "
+                f"{c.sensitivity * 1e9:.4g} nm/{self.deflection_unit} "
+                f"({self.calibration_source})")
 
 
 def is_vendor_file(path: str | os.PathLike) -> bool:
@@ -127,14 +139,29 @@ def is_vendor_file(path: str | os.PathLike) -> bool:
 
 
 def _error_text(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text[:300]
+    """The library's message in one line, without Python exception class names."""
+    from spmdaq.error_text import one_line
+
+    return one_line(exc)[:300]
+
+
+def meta_override(suffix: str, spring_constant: float | None = None,
+                  sensitivity: float | None = None) -> dict[str, float]:
+    """The `meta_override` afmformats takes for these operator values (spring constant N/m,
+    sensitivity m/V, or m/nA for NT-MDT, whose loader wants m/A of its nA signal)."""
+    out: dict[str, float] = {}
+    if spring_constant is not None:
+        out["spring constant"] = float(spring_constant)
+    if sensitivity is not None:
+        out["sensitivity"] = float(sensitivity) * (1e9 if suffix.lower() == ".txt" else 1.0)
+    return out
 
 
 def read_vendor_file(path: str | os.PathLike, *, spring_constant: float | None = None,
                      sensitivity: float | None = None) -> VendorFile:
-    """Read every curve of a vendor file. spring_constant (N/m) and sensitivity (m/V), if
-    given, replace the file's values (and supply them where the format has none)."""
+    """Read every curve of a vendor file. spring_constant (N/m) and sensitivity (m/V; m/nA
+    for NT-MDT), if given, replace the file's values (and supply them where the format has
+    none; the forces follow)."""
     import afmformats
     from afmformats import errors as afm_errors
 
@@ -145,11 +172,7 @@ def read_vendor_file(path: str | os.PathLike, *, spring_constant: float | None =
     if suffix not in SUFFIXES:
         raise VendorFileError(f"{p}: unsupported file type {suffix!r} (one of "
                               f"{', '.join(SUFFIXES)})")
-    override: dict[str, float] = {}
-    if spring_constant is not None:
-        override["spring constant"] = float(spring_constant)
-    if sensitivity is not None:
-        override["sensitivity"] = float(sensitivity)
+    override = meta_override(suffix, spring_constant, sensitivity)
     if suffix in NEEDS_CALIBRATION and len(override) < 2:
         raise VendorFileError(f"{p.name}: {SUFFIXES[suffix]} files do not store the spring "
                               "constant and deflection sensitivity: give --spring-constant "
@@ -161,14 +184,15 @@ def read_vendor_file(path: str | os.PathLike, *, spring_constant: float | None =
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            data = afmformats.load_data(p, meta_override=override or None)
+            data = afmformats.load_data(
+                p, meta_override=None if suffix in RESCALED_HERE else override or None)
     except afm_errors.MissingMetaDataError as exc:
         keys = ", ".join(getattr(exc, "meta_keys", []) or [])
         raise VendorFileError(f"{p.name}: the file lacks {keys or 'metadata'}: give "
                               "--spring-constant / --invols") from None
     except (afm_errors.AFMFileFormatError, Exception) as exc:  # noqa: BLE001
         raise VendorFileError(f"{p.name}: not a readable {SUFFIXES[suffix]} file "
-                              f"({type(exc).__name__}: {_error_text(exc)})") from None
+                              f"({_error_text(exc)})") from None
     finally:
         logging.disable(previous)
     if not data:
@@ -184,6 +208,17 @@ def read_vendor_file(path: str | os.PathLike, *, spring_constant: float | None =
             s = float(md.get("sensitivity", np.nan))
             if not (np.isfinite(k) and k > 0):
                 raise VendorFileError(f"{p.name}: no spring constant: give --spring-constant")
+            force = np.asarray(d["force"], dtype=float)
+            if suffix in RESCALED_HERE and override:
+                if "sensitivity" in override and not (np.isfinite(s) and s > 0):
+                    raise VendorFileError(f"{p.name}: the file's deflection sensitivity is "
+                                          "unknown, so --invols cannot replace it")
+                k_new = override.get("spring constant", k)
+                s_new = override.get("sensitivity", s)
+                force = force * (k_new / k) * (s_new / s if "sensitivity" in override else 1.0)
+                k, s = k_new, s_new
+            if suffix in DEFLECTION_UNIT:
+                s *= 1e-9  # afmformats' m/A -> m/nA
             gi = None
             if "grid index x" in md and "grid index y" in md:
                 gi = (int(md["grid index x"]), int(md["grid index y"]))
@@ -193,7 +228,7 @@ def read_vendor_file(path: str | os.PathLike, *, spring_constant: float | None =
             curves.append(Curve(
                 index=i, modality=str(d.modality),
                 height=np.asarray(d["height (measured)"], dtype=float),
-                force=np.asarray(d["force"], dtype=float),
+                force=force,
                 segment=np.asarray(d["segment"], dtype=int),
                 time=np.asarray(d["time"], dtype=float) if "time" in cols else None,
                 spring_constant=k, sensitivity=s, grid_index=gi, position=pos,
@@ -204,8 +239,7 @@ def read_vendor_file(path: str | os.PathLike, *, spring_constant: float | None =
     except VendorFileError:
         raise
     except Exception as exc:  # noqa: BLE001
-        raise VendorFileError(f"{p.name}: corrupted data ({type(exc).__name__}: "
-                              f"{_error_text(exc)})") from None
+        raise VendorFileError(f"{p.name}: corrupted data ({_error_text(exc)})") from None
     modalities = {c.modality for c in curves}
     if len(modalities) != 1:
         raise VendorFileError(f"{p.name}: mixed modalities {sorted(modalities)}")
@@ -223,4 +257,5 @@ def read_vendor_file(path: str | os.PathLike, *, spring_constant: float | None =
         "operator" if len(override) == 2 else "file + operator")
     return VendorFile(path=p, maker=SUFFIXES[suffix], curves=curves,
                       modality=curves[0].modality, grid_shape=shape, grid_size=size,
-                      grid_origin=origin, calibration_source=source)
+                      grid_origin=origin, calibration_source=source,
+                      deflection_unit=DEFLECTION_UNIT.get(suffix, "V"))

@@ -19,6 +19,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -62,25 +63,36 @@ def analyze_batch(curves: list[Curve], settings: VendorSettings) -> list[dict[st
         try:
             out.append(analyze_curve(c, settings))
         except Exception as exc:  # noqa: BLE001 - one bad pixel never aborts the map
-            out.append({"index": c.index, "status": f"failed: {type(exc).__name__}: "
-                        f"{' '.join(str(exc).split())}"})
+            from spmdaq.error_text import one_line
+
+            out.append({"index": c.index, "status": f"failed: {one_line(exc)}"})
     return out
 
 
 def analyze_vendor_map(vf: VendorFile, settings: VendorSettings, *, scheduler: str | None =
                        None, workers: int | None = None, phases: int | None = None,
-                       batch: int = 16) -> dict[str, Any]:
+                       batch: int = 16, progress: Callable[[int, int], None] | None = None
+                       ) -> dict[str, Any]:
     """Analyse every pixel of a vendor map on Dask; the JSON (grid, size_m, maps, units,
-    status, curves, [phases])."""
+    status, curves, [phases]). `progress(done, n)` is called as each batch of curves is
+    fitted (done curves of n)."""
     import dask
 
     from spmdaq.maps.analysis import _compute
 
     nx, ny = vf.grid_shape
     settings_d = dask.delayed(settings, traverse=False)
+    starts = list(range(0, len(vf.curves), batch))
     tasks = [dask.delayed(analyze_batch, pure=True)(vf.curves[i:i + batch], settings_d)
-             for i in range(0, len(vf.curves), batch)]
-    entries = [e for part in _compute(tasks, scheduler, workers) for e in part]
+             for i in starts]
+    done = [0]
+
+    def on_done(i: int) -> None:
+        done[0] += min(batch, len(vf.curves) - starts[i])
+        if progress is not None:
+            progress(done[0], len(vf.curves))
+
+    entries = [e for part in _compute(tasks, scheduler, workers, on_done) for e in part]
     names = FD_MAPS if vf.modality == "force-distance" else DWELL_MAPS
     maps = {name: np.full((ny, nx), np.nan) for name in names}
     codes = np.full(ny * nx, ST_MISSING, dtype=int)
@@ -221,6 +233,45 @@ def write_vendor_map(path: str | Path, vf: VendorFile, out: dict[str, Any]) -> N
         raise
 
 
+class _Progress:
+    """`progress(done, n)`: a rich bar of the fitted curves on stderr (a terminal only; not
+    with -q), as `spmdaq analyze MAP.h5` shows its pixels."""
+
+    def __init__(self, quiet: bool = False):
+        self.quiet = quiet or not sys.stderr.isatty()
+        self._bar = None
+        self._task = None
+
+    def __enter__(self) -> _Progress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+    def __call__(self, done: int, n: int) -> None:
+        if self.quiet:
+            return
+        if self._bar is None:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self._bar = Progress(TextColumn("fitting curves"), BarColumn(),
+                                 MofNCompleteColumn(), TextColumn("ETA"),
+                                 TimeRemainingColumn(), TimeElapsedColumn(),
+                                 console=Console(stderr=True))
+            self._bar.start()
+            self._task = self._bar.add_task("fit", total=n)
+        self._bar.update(self._task, completed=done)
+
+
 def cmd_analyze_vendor_map(args: argparse.Namespace, vf: VendorFile, settings: VendorSettings,
                            console) -> int:
     """`spmdaq analyze FILE.jpk-force-map`: per-pixel fits on Dask, the map record at --out
@@ -232,9 +283,10 @@ def cmd_analyze_vendor_map(args: argparse.Namespace, vf: VendorFile, settings: V
         print(f"spmdaq analyze: {out_path} exists: not overwritten (give another --out)",
               file=sys.stderr)
         return 1
-    out = analyze_vendor_map(vf, settings, scheduler=getattr(args, "scheduler", None),
-                             workers=getattr(args, "workers", None),
-                             phases=getattr(args, "phases", None))
+    with _Progress(quiet=getattr(args, "quiet", False)) as progress:
+        out = analyze_vendor_map(vf, settings, scheduler=getattr(args, "scheduler", None),
+                                 workers=getattr(args, "workers", None),
+                                 phases=getattr(args, "phases", None), progress=progress)
     write_vendor_map(out_path, vf, out)
     nx, ny = out["grid"]
     key = "youngs_modulus" if vf.modality == "force-distance" else "instantaneous_modulus"

@@ -49,6 +49,14 @@ TITLES = {
     "fit_residual": "relative residual of the J(t) fit",
     "contact_lost": "tip lost contact during the pixel",
 }
+#: the maps of a vendor force map (spmdaq.formats.vendor_maps): force-curve fits per pixel
+VENDOR_TITLES = {
+    "youngs_modulus": "Young's modulus E (force-curve fit)",
+    "contact_point": "contact point (vertical tip position)",
+    "fit_residual": "relative residual of the force-curve fit",
+    "adhesion_force": "adhesion (pull-off) force",
+    "max_indentation": "maximum indentation in the fit",
+}
 #: quantities shown as symbols on the colour bar when they have no unit
 SYMBOLS = {"tan_delta_10Hz": "tan δ", "tan_delta_100Hz": "tan δ", "tan_delta_1kHz": "tan δ",
            "fit_residual": "residual"}
@@ -58,11 +66,13 @@ NOISE_SIGMAS = 3.0
 DPI = 110
 
 
-def title_of(name: str) -> str:
-    """The readable title of map `name` (`<name>_std`: its 1-sigma uncertainty)."""
+def title_of(name: str, *, vendor: bool = False) -> str:
+    """The readable title of map `name` (`<name>_std`: its 1-sigma uncertainty); vendor:
+    a map of a vendor force map (force-curve fits)."""
+    titles = {**TITLES, **VENDOR_TITLES} if vendor else TITLES
     if name.endswith("_std"):
-        return f"1σ uncertainty of the {TITLES.get(name[:-4], name[:-4].replace('_', ' '))}"
-    return TITLES.get(name, name.replace("_", " "))
+        return f"1σ uncertainty of the {titles.get(name[:-4], name[:-4].replace('_', ' '))}"
+    return titles.get(name, name.replace("_", " "))
 
 
 def unit_label(name: str, unit: str) -> tuple[float, str]:
@@ -227,6 +237,7 @@ def map_figures(record: str | Path) -> dict[str, Figure]:
         result = json.loads(f["analysis/result"][()])
         emulator = _flat_config((reader.config or {}).get("emulator"))
     figures: dict[str, Figure] = {}
+    vendor = str(site).startswith("vendor:")  # spmdaq.formats.vendor_maps' records
     for name, values in maps.items():
         fig = Figure(figsize=(5.4, 4.3), dpi=DPI)
         ax = fig.subplots()
@@ -234,7 +245,8 @@ def map_figures(record: str | Path) -> dict[str, Figure]:
             label_map(ax, values, grid, title=title_of(name), names=["kept", "lost"],
                       colours=["#d9e6f2", "#c0392b"])
         else:
-            heat_map(ax, values, grid, title=title_of(name), unit=units[name], name=name,
+            heat_map(ax, values, grid, title=title_of(name, vendor=vendor), unit=units[name],
+                     name=name,
                      cmap="magma" if name.endswith("_std") else "viridis",
                      std=maps.get(f"{name}_std"))
         fig.tight_layout()
@@ -244,7 +256,9 @@ def map_figures(record: str | Path) -> dict[str, Figure]:
         fig = Figure(figsize=(5.4, 4.3), dpi=DPI)
         ax = fig.subplots()
         palette = ["#2c7bb6", "#d7191c", "#fdae61", "#abd9e9", "#1a9641", "#7b3294"]
-        label_map(ax, labels, grid, title="phases (k-means on the moduli)",
+        label_map(ax, labels, grid, title="phases (k-means on log E)" if vendor and
+                  "youngs_modulus" in maps else
+                  "phases (k-means on the moduli)",
                   names=_phase_names(k), colours=palette)
         fig.tight_layout()
         figures["map_phases"] = fig
@@ -308,5 +322,5 @@ def plot_map(record: str | Path, out_dir: str | Path) -> list[Path]:
     return paths
 
 
-__all__ = ["MIN_RELATIVE_SPAN", "TITLES", "heat_map", "label_map", "map_figures",
-           "material_at", "plot_map", "robust_limits", "title_of", "true_creep"]
+__all__ = ["MIN_RELATIVE_SPAN", "TITLES", "VENDOR_TITLES", "heat_map", "label_map",
+           "map_figures", "material_at", "plot_map", "robust_limits", "title_of", "true_creep"]

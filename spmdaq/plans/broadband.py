@@ -127,6 +127,8 @@ class MeasurementResult:
     miic_drive_limited: bool = False
     miic_in_band_error: float = float("nan")
     miic_reachable_error: float = float("nan")
+    # the frequencies (Hz) of the bins the limits cut (the /miic/limits `frequency` dataset)
+    miic_limited_freq_hz: np.ndarray | None = None
     drive: np.ndarray | None = None  # V, one copy of the converged drive
     force_curves: dict[str, ForceCurve] = field(default_factory=dict)
     capture_counters: dict[str, int] = field(default_factory=dict)  # site -> first counter
@@ -567,6 +569,7 @@ def _limits_report(learner: MiicLearner, result: MeasurementResult, limits: Driv
     limited = last.limited if last.limited is not None else np.zeros(0, dtype=bool)
     freq = learner.frequencies[limited] if limited.size else np.zeros(0)
     scale = last.target_scale[limited] if last.target_scale is not None else np.zeros(0)
+    result.miic_limited_freq_hz = freq
     head = limits.headroom(learner.best_input)
     yield msg("record", "miic/limits", {"frequency": freq, "target_scale": scale},
               attrs={"ao_min": limits.ao_min, "ao_max": limits.ao_max,

@@ -95,7 +95,7 @@ def nanite_table(repeat: int, extra: Path | None = None) -> bool:
     print(f"{'file':<48}{'#':>3}{'spmdaq E (Pa)':>15}{'nanite E':>12}{'diff':>9}"
           f"{'spmdaq ms':>11}{'nanite ms':>11}{'ratio':>7}")
     t_s, t_n = [], []
-    from spmdaq.formats.readers import SUFFIXES
+    from spmdaq.formats.readers import SUFFIXES, meta_override
 
     paths = sorted(DATA.iterdir())
     if extra is not None:
@@ -108,7 +108,7 @@ def nanite_table(repeat: int, extra: Path | None = None) -> bool:
         st = settings_from(None, tip_shape="paraboloid", tip_radius="10e-6", poisson="0.5",
                            **OPERATOR) if needs else st_file
         vf = read_vendor_file(path, spring_constant=st.spring_constant, sensitivity=st.invols)
-        override = ({"spring constant": st.spring_constant, "sensitivity": st.invols}
+        override = (meta_override(path.suffix, st.spring_constant, st.invols)
                     if needs else None)
         logging.disable(logging.CRITICAL)
         group = afmformats.load_data(path, meta_override=override)
