@@ -89,6 +89,7 @@ SCHEMA: dict[str, _Rule] = {
                              "'paraboloid', 'sphere', 'cone' or 'sphero_cone'"),
     "cantilever.tip_half_angle_deg": ("float", lambda v: 0 < v < 90, "between 0 and 90 degrees"),
     "cantilever.dynamics": ("str", lambda v: v in DYNAMICS, "'quasi_static' or 'oscillator'"),
+    "cantilever.integrator": ("str", lambda v: v in ("exact", "bdf2"), "'exact' or 'bdf2'"),
     "cantilever.free_resonance_hz": ("float", _positive, "> 0 Hz"),
     "cantilever.quality_factor": ("float", lambda v: v > 0.5, "> 0.5"),
     "cantilever.temperature": ("float", _non_negative, ">= 0 K"),

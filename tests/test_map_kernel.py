@@ -108,7 +108,15 @@ def test_chunked_tasks_on_a_two_process_cluster_give_the_in_process_maps(bench_m
                       dashboard_address="127.0.0.1:0") as cluster:
         remote = analyze_map(bench_map, scheduler=cluster.scheduler_address, write=False,
                              batch=2)
-    assert local["maps"] == remote["maps"] and local["status"] == remote["status"]
+    # the same maps in process and on the cluster: same status, every number to 1e-12
+    # relative (issue 25 allows 1e-9; the workers' BLAS/FFT threading may move the last bit)
+    assert local["status"] == remote["status"] and local["maps"].keys() == remote["maps"].keys()
+    for name, values in local["maps"].items():
+        a, b = np.asarray(values), np.asarray(remote["maps"][name])
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, equal_nan=True, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
     assert local["pixels_ok"] == GRID[0] * GRID[1]
     nx = GRID[0]
     for name in NUMBERS:  # and the per-pixel function's numbers, pixel by pixel

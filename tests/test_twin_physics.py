@@ -59,13 +59,15 @@ def sneddon_sphere_table(radius):
     return geometry
 
 
-def reference_chain(cfg, site, ao):
+def reference_chain(cfg, site, ao, stage=(0.0, 0.0)):
     """The plant from AO to deflection, as one ODE integrated by scipy (LSODA, rtol 1e-10)
     over each sample interval: DAC codes and latency, linear piezo modes driven by the held
     AO (hysteresis off in these tests), a point-mass tip with air damping on its absolute
     velocity, DMT adhesion, and the Lee-Radok contact written with states
     w_i' = (P - w_i)/tau_i, for which the creep-form law reads f(h)/(1-nu^2) = J(0) P -
-    sum J_i w_i. Returns deflection and piezo z at the sample instants."""
+    sum J_i w_i. `stage` = (s0 m, v m/s): the surface (tip-scanning piezo) at s0 + v t, 0
+    the height at which it meets the tip at rest at 0 V. Returns deflection and piezo z at
+    the sample instants."""
     dt = 1 / cfg["daq.sample_rate"]
     k = cfg["cantilever.spring_constant"]
     w0 = 2 * np.pi * cfg["cantilever.free_resonance_hz"]
@@ -95,6 +97,7 @@ def reference_chain(cfg, site, ao):
         ym, yv, x, v, w = y[:nm], y[nm:2 * nm], y[2 * nm], y[2 * nm + 1], y[2 * nm + 2:]
         z = wt @ ym
         s, b = (0.0, -z) if tip else (z, 0.0)
+        s += stage[0] + stage[1] * t
         h = s - x
         pc = max((geometry(h) / (1 - nu**2) + ji @ w) / (j0 + ji.sum()), 0.0) if h > 0 else 0.0
         f_tip = pc - adhesion if pc > 0 else 0.0
@@ -114,12 +117,16 @@ def reference_chain(cfg, site, ao):
     return defl, zs
 
 
+@pytest.mark.parametrize("integrator", ["bdf2", "exact"])
 @pytest.mark.parametrize("site, n", [("pdms", 400), ("sapphire", 200)])
-def test_oscillator_matches_a_fine_step_reference(realistic, site, n):
+def test_oscillator_matches_a_fine_step_reference(realistic, site, n, integrator):
     """Realistic bench (oscillator, tip-scanning, sphere, adhesion): the plant's deflection
-    equals the independent ODE solution. On sapphire the coupled contact mode lies near
-    2 MHz (stiff: 0.05 samples of period); on PDMS near 14 kHz (in band)."""
-    cfg = realistic.replace(**QUIET, **{"piezo.hysteresis_width": 0.0})
+    equals the independent ODE solution, with either lever integrator (BDF2 sub-steps; the
+    exact one: matrix exponentials and 2 remainder sub-steps). On sapphire the coupled
+    contact mode lies near 2 MHz (stiff: 0.05 samples of period); on PDMS near 14 kHz (in
+    band)."""
+    cfg = realistic.replace(**QUIET, **{"piezo.hysteresis_width": 0.0,
+                                        "cantilever.integrator": integrator})
     if site == "sapphire":
         # DMT's force step at h = 0 makes the 2 MHz, Q ~ 5000 contact mode chatter in the
         # reference solver at first touch; adhesion is checked on its own below
@@ -137,6 +144,40 @@ def test_oscillator_matches_a_fine_step_reference(realistic, site, n):
     assert dynamic > 0.5e-9  # the drive really moves it
     assert np.max(np.abs(err)) / dynamic < 0.02
     assert np.sqrt(np.mean(err**2)) / dynamic < 0.005
+
+
+@pytest.fixture(scope="module")
+def stage_approach(realistic):
+    """The coarse stage lifts sapphire (no adhesion: see above) into the tip at z_speed from
+    4 nm below it, then presses on (0 V on the piezo): the configuration, the start, the
+    speed and the reference's deflection (the surface at the sample instant n is the stage's
+    after n + 1 steps of the motor)."""
+    cfg = realistic.replace(**QUIET, **{"piezo.hysteresis_width": 0.0,
+                                        "samples.sapphire.adhesion_force": 0.0})
+    n, s0, v = 300, -4e-9, cfg["stage.z_speed"]
+    ref, _ = reference_chain(cfg, "sapphire", np.zeros(n),
+                             stage=(s0 + v / cfg["daq.sample_rate"], v))
+    return cfg, s0, v, ref
+
+
+@pytest.mark.parametrize("integrator", ["bdf2", "exact"])
+def test_stage_approach_onto_a_stiff_surface_matches_the_fine_step_reference(
+        stage_approach, integrator):
+    """The touch of a moving surface (the coarse approach before every capture; the contact
+    mode near 2 MHz, far above the sample rate): either integrator follows the independent
+    ODE solution to 0.5 nm (the reference's elastic chatter at the touch is ~0.2 nm) and the
+    tip then rides on the surface. An exact integrator that took the surface's rate within a
+    sub-step 4x too small kicked the tip off by 50-100 nm here (the DEFLECTION_LIMIT faults
+    of full measurements)."""
+    cfg, s0, v, ref = stage_approach
+    plant = fs.plant.Plant(cfg.replace(**{"cantilever.integrator": integrator}),
+                           site="sapphire", stage_z=0.0)
+    plant.state[:] = 0.0
+    plant.state[K.S_STAGE_Z] = -cfg["samples.sapphire.surface_height"] + s0
+    out = plant.run(np.zeros(ref.size), stage_velocity=v, stage_target=1.0)
+    assert ref[-1] > 100e-9  # the surface pushed the lever up by > 100 nm
+    assert out.contact_samples > 280  # touched after ~10 samples and stayed
+    assert np.max(np.abs(out.deflection - ref)) < 0.5e-9
 
 
 def test_oscillator_differs_from_quasi_static_in_band(realistic):

@@ -6,10 +6,27 @@ One call advances the plant over a block of samples. Signal chain per sample:
     hysteresis -> optional exponential and logarithmic creep -> piezo modes (exact ZOH)
     -> sample surface height (+ tip-sample drift)
     -> tip-sample contact (creep-form Lee-Radok with Prony states and a Newton solve, or the
-       unilateral MDR row, contact_mdr) against the lever (point mass or beam modes, BDF2
-       sub-steps; or quasi-static) -> optical lever (end slope) + sensor noise + drift
+       unilateral MDR row, contact_mdr) against the lever (point mass or beam modes; or
+       quasi-static) -> optical lever (end slope) + sensor noise + drift
     -> detected deflection / invols -> 16-bit ADC (clip flagged)     (AI channel 0)
     piezo z -> z-sensor nonlinearity + noise -> / z-sensor gain -> 16-bit ADC   (AI channel 1)
+
+The oscillator lever has two integrators (`cantilever.integrator`):
+- "exact" (`_exact_sample`, params.exact_tables): the lever's modes, the piezo's path, the AI
+  filter of both channels and a linear viscoelastic contact (a disc of the current contact
+  radius: its static spring and fast Prony arms, from a geometric grid of stiffnesses) are
+  one linear system, advanced by precomputed matrix exponentials: one step per sample out of
+  contact, P.EXACT_CONTACT_SUBSTEPS in contact, where only the remainder (the contact law's
+  force minus the linear contact's, linear over a sub-step) is solved with the contact law.
+  The unilateral MDR row keeps its always-in-contact core as sums (contact_mdr): its cost
+  does not grow with the elements inside it. Thermal noise: the exact covariance over a
+  sample, added at its end. Transitions: a touch redoes its sub-step with the touching
+  contact's entry; on a stiff contact whose mode the sub-step does not resolve (an entry with
+  a dashpot) the touch is inelastic (the tip brought to the surface's rate and onto it at the
+  sub-step's start), and a contact entry's sub-step that ends without contact is redone with
+  the free lever: neither pumps a chattering tip up.
+- "bdf2" (the former kernel): BDF2 sub-steps of at most P.SUBSTEP_PHASE rad of the free
+  resonance with fitted inertia, the contact solved at every sub-step.
 
 The seed's idealisation (`_step_ideal`) uses only +, -, *, /, sqrt, min, max and floor per
 sample; the general path adds log1p (sphere), asin (blunted cone) and exp (the MDR's released
@@ -42,7 +59,12 @@ S_CONTACT_A_PREV = 24  # sphere: contact radius one solve before S_CONTACT_A (m)
 S_ZIN_PREV = 25  # piezo input held over the last sample interval (m), for the sub-step table
 S_LOG_CREEP = 26  # first of P.LOG_CREEP_TERMS logarithmic-creep states (m)
 S_Z_DRIFT = S_LOG_CREEP + P.LOG_CREEP_TERMS  # tip-sample vertical drift (m, surface up)
-N_STATE = S_Z_DRIFT + 1
+# exact lever integrator: the stiffness table entry in use, the tip force (N) and the gap
+# s - X~ (m, surface minus tip without the dropped modes) at the last (sub-)step end
+S_EX_K, S_EX_F, S_EX_GAP = S_Z_DRIFT + 1, S_Z_DRIFT + 2, S_Z_DRIFT + 3
+S_EX_GD = S_Z_DRIFT + 4  # and the gap's rate (m/s)
+S_EX_W = S_Z_DRIFT + 5  # the linear contact's relaxation states (P.EXACT_ARMS, m)
+N_STATE = S_EX_W + P.EXACT_ARMS
 
 # Indices into the block flag vector returned by the kernel.
 F_AO_CLIPPED, F_AI_CLIPPED, F_STAGE_STOP, F_CONTACT_SAMPLES = 0, 1, 2, 3
@@ -420,11 +442,321 @@ def _filter_weights(n_sub, phi, g1, g2):
     return m, w
 
 
+@njit(cache=True)
+def _exact_substep(tab, e, y, q, nl, nq, u, s0, s1, r0, drift, yt):
+    """Linear part of one exact (sub-)step with table entry e (params.exact_tables): yt = the
+    lever + filter + relaxation state at the step end without the remainder's end value (its
+    response column is tab[e, :, nl + nq + 4]) and without the thermal noise."""
+    c_u = nl + nq
+    for i in range(nl):
+        acc = (tab[e, i, c_u] * u + tab[e, i, c_u + 1] * s0 + tab[e, i, c_u + 2] * s1
+               + tab[e, i, c_u + 3] * r0 + tab[e, i, c_u + 5] * drift)
+        for c in range(nl):
+            acc += tab[e, i, c] * y[c]
+        for c in range(nq):
+            acc += tab[e, i, nl + c] * q[c]
+        yt[i] = acc
+
+
+@njit(cache=True)
+def _exact_noise(tab, e, y, nl, nq, noise, n, rows, ex_out):
+    """The thermal noise of a sample (entry e's exact covariance over it) into y[:rows];
+    its normals: noise columns 1, 2 (the quasi-static lever's), then 5 on. Returns what it
+    moved X~ (m) and X~' (m/s) by."""
+    c_s = nl + nq + 6
+    n_s = tab.shape[2] - c_s
+    dx, dv = 0.0, 0.0
+    for i in range(rows):
+        acc = tab[e, i, c_s] * noise[n, 1] + tab[e, i, c_s + 1] * noise[n, 2]
+        for c in range(2, n_s):
+            acc += tab[e, i, c_s + c] * noise[n, 3 + c]
+        y[i] += acc
+        dx += ex_out[0, i] * acc
+        dv += ex_out[1, i] * acc
+    return dx, dv
+
+
+@njit(cache=True)
+def _exact_entry(kidx, state, sc, ex_kc, mdr, shape, c1, res, mdr_gcum, mdr_glob):
+    """The stiffness table entry for the next (sub-)step: the contact's tangent stiffness
+    (2 a E*(0), in series with the dropped modes) to the nearest grid point, kept while
+    within 3/4 of a grid step of the current one; 0 (k' = 0) out of contact."""
+    if state[S_CONTACT] == 0.0:
+        return 0
+    j0 = sc[P.P_EXACT_J0]
+    if mdr:
+        kc = 2.0 * sc[P.P_EXACT_E0] * mdr_gcum[0, int(mdr_glob[0])]
+    elif shape == 0:
+        kc = 1.5 * math.sqrt(max(state[S_INDENT], 0.0)) / (c1 * j0)
+    elif shape == 2:
+        kc = 2.0 * state[S_INDENT] / (c1 * j0)
+    else:
+        kc = 2.0 * state[S_CONTACT_A] / (c1 * j0)
+    kt = kc / (1.0 + kc * res)
+    lr = math.log(P.EXACT_K_RATIO)
+    n_grid = ex_kc.shape[0] - 1
+    k_lo = sc[P.P_SPRING] * P.EXACT_K_MIN  # entry 1; entry i: k_lo EXACT_K_RATIO^(i - 1)
+    if kidx > 0 and ex_kc[kidx, 5] < kt < ex_kc[kidx, 6]:
+        return kidx
+    if kt <= k_lo:
+        return 1
+    new = 1 + int(math.floor(math.log(kt / k_lo) / lr + 0.5))
+    return min(new, n_grid - 1)
+
+
+@njit(cache=True)
+def _exact_sample(n, noise, sc, beam, ex_tab, ex_kc, ex_pz, ex_out, pend, u_prev, st_prev,
+                  st_now, drift, tip_side, mdr, shape, c1, tip_r, jeff_sub, adhesion,
+                  sub_a, sub_b, sub_c, prony_j, prony_x, tip_b, tip_cot,
+                  mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv, mdr_eeff, mdr_el, mdr_glob,
+                  mdr_scratch, state, beam_x, filt_x, filtered, work, q_start, bk_state,
+                  bk_el, bk_glob, bk_prony):
+    """One sample of the oscillator lever by the exact integrator (params.exact_tables): the
+    lever's modes, the contact's linear spring k' of the current table entry and the
+    deflection filter exactly; the contact's remainder R = F - k' (s - X~) linear over each of
+    the M sub-steps, its end value solved with the contact law (an out-of-contact sample that
+    cannot touch: one whole-sample step). Returns (deflection m, detected m, tip force N,
+    indentation m, in contact, filtered deflection m)."""
+    n_beam = beam.shape[0]
+    nl = ex_tab.shape[1]
+    nq = ex_pz.shape[1]
+    ms = int(sc[P.P_EXACT_M])
+    free_e = ex_tab.shape[0] - 1  # the whole-sample entry; contact entries 0 .. free_e - 1
+    rigid, res, res_slope = sc[P.P_BEAM_RIGID], sc[P.P_BEAM_RES], sc[P.P_BEAM_RES_SLOPE]
+    i_arm, n_arm = int(ex_out[6, 0]), int(ex_out[6, 1])  # the contact's relaxation states
+    y = work[0]
+    yt = work[1]
+    q = work[2]
+    q0 = work[3]
+    for i in range(n_beam):
+        y[2 * i] = beam_x[i, 0]
+        y[2 * i + 1] = beam_x[i, 1]
+    n_f = i_arm - 2 * n_beam
+    for i in range(n_f):
+        y[2 * n_beam + i] = filt_x[0, i]
+    for i in range(n_arm):
+        y[i_arm + i] = state[S_EX_W + i]
+    for i in range(nq):  # the piezo at the interval start
+        acc = ex_pz[2, i, nq] * u_prev
+        for c in range(nq):
+            acc += ex_pz[2, i, c] * pend[c]
+        q0[i] = acc
+        q_start[i] = acc
+    kidx = int(state[S_EX_K])
+    f_prev = state[S_EX_F]
+    gap_prev = state[S_EX_GAP]
+    gd_prev = state[S_EX_GD]
+    force, h, contact = 0.0, 0.0, False
+    done = False
+    b_end = 0.0
+    if kidx == 0 and state[S_CONTACT] == 0.0:
+        # out of contact: the whole sample in one step, kept unless the tip can touch at its end
+        _exact_substep(ex_tab, free_e, y, q0, nl, nq, u_prev, st_prev, st_now, f_prev, drift,
+                       yt)
+        _exact_noise(ex_tab, free_e, yt, nl, nq, noise, n, i_arm, ex_out)
+        z_end, b_end, zv_end, bv_end = 0.0, 0.0, 0.0, 0.0
+        for i in range(nq):
+            acc = ex_pz[1, i, nq] * u_prev
+            for c in range(nq):
+                acc += ex_pz[1, i, c] * q0[c]
+            q[i] = acc
+            z_end += ex_out[2, i] * acc
+            b_end += ex_out[3, i] * acc
+            zv_end += ex_out[4, i] * acc
+            bv_end += ex_out[5, i] * acc
+        xl = rigid * b_end
+        xv = rigid * bv_end
+        for i in range(nl):
+            xl += ex_out[0, i] * yt[i]
+            xv += ex_out[1, i] * yt[i]
+        s_full = st_now if tip_side else st_now + z_end
+        sv = (st_now - st_prev) / (sc[P.P_SUBSTEP_DT] * sc[P.P_SUBSTEPS])
+        if not tip_side:
+            sv += zv_end
+        if s_full - xl <= 0.0:  # (k' = 0: s_eff is the gap)
+            done = True
+            for i in range(i_arm):
+                y[i] = yt[i]
+            for i in range(n_arm):  # no contact: its relaxation states rest (touch at g = 0)
+                y[i_arm + i] = 0.0
+            for _ in range(ms):  # the contact's clock runs on at its sub-step
+                if mdr:
+                    mdr_idle(mdr_mat, mdr_glob)
+                else:
+                    _contact_none(sub_a, sub_b, sub_c, prony_x, state)
+            state[S_FORCE] = 0.0
+            state[S_INDENT] = 0.0
+            f_prev = 0.0
+            gap_prev = s_full - xl
+            gd_prev = sv - xv  # the gap's rate: an inelastic touch next takes it out
+    if not done:
+        for i in range(nq):
+            q[i] = q0[i]
+        c_r1 = nl + nq + 4
+        hc = ms / (sc[P.P_SUBSTEP_DT] * sc[P.P_SUBSTEPS])  # 1 / sub-step (1/s)
+        for j in range(ms):
+            # a touch: the sub-step once more with the touching contact's entry (its linear
+            # contact holds the tip from the sub-step's start: inelastic, as the BDF2
+            # kernel's L-stable step; the remainder alone, linear over the sub-step, would
+            # bounce it off with energy gained)
+            released = False
+            for attempt in range(3):
+                if kidx == 0 and attempt == 0:
+                    bk_state[:] = state
+                    bk_el[:, :] = mdr_el
+                    bk_glob[:] = mdr_glob
+                    bk_prony[:] = prony_x
+                kp, cd = ex_kc[kidx, 0], ex_kc[kidx, 1]
+                cr, crv = ex_kc[kidx, 2], ex_kc[kidx, 3]
+                den = 1.0 - ex_kc[kidx, 4]
+                cc = cr / den + res
+                kk = 1.0 / cc
+                s0 = st_prev + (j / ms) * (st_now - st_prev)
+                s1 = st_prev + ((j + 1.0) / ms) * (st_now - st_prev)
+                f_lin = kp * gap_prev + cd * gd_prev
+                for i in range(n_arm):
+                    f_lin += ex_kc[kidx, 7 + i] * y[i_arm + i]
+                r0 = f_prev - f_lin
+                _exact_substep(ex_tab, kidx, y, q, nl, nq, u_prev, s0, s1, r0, drift, yt)
+                z_end, b_end, zv_end, bv_end = 0.0, 0.0, 0.0, 0.0
+                for i in range(nq):
+                    acc = ex_pz[0, i, nq] * u_prev
+                    for c in range(nq):
+                        acc += ex_pz[0, i, c] * q[c]
+                    q0[i] = acc
+                for i in range(nq):
+                    z_end += ex_out[2, i] * q0[i]
+                    b_end += ex_out[3, i] * q0[i]
+                    zv_end += ex_out[4, i] * q0[i]
+                    bv_end += ex_out[5, i] * q0[i]
+                xl = rigid * b_end
+                xv = rigid * bv_end
+                for i in range(nl):
+                    xl += ex_out[0, i] * yt[i]
+                    xv += ex_out[1, i] * yt[i]
+                sv = (s1 - s0) * hc
+                if tip_side:
+                    s_full = s1
+                else:
+                    s_full = s1 + z_end
+                    sv += zv_end
+                gap_lin = s_full - xl
+                gd_lin = sv - xv
+                f_lin = kp * gap_lin + cd * gd_lin
+                for i in range(n_arm):
+                    f_lin += ex_kc[kidx, 7 + i] * yt[i_arm + i]
+                s_eff = gap_lin + cr * f_lin / den
+                if released:  # the contact law has released the tip in this sub-step already
+                    f_j, h_j, c_j = 0.0, 0.0, False
+                elif mdr:
+                    if s_eff > 0.0 or state[S_CONTACT] != 0.0:
+                        f_j, h_j, c_j = _contact_mdr(s_eff + adhesion * cc, s_eff, kk, adhesion,
+                                                     mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
+                                                     mdr_eeff, mdr_el, mdr_glob, mdr_scratch, state)
+                    else:
+                        mdr_idle(mdr_mat, mdr_glob)
+                        state[S_FORCE] = 0.0
+                        state[S_INDENT] = 0.0
+                        f_j, h_j, c_j = 0.0, 0.0, False
+                elif s_eff > 0.0 or state[S_CONTACT] != 0.0:
+                    f_j, h_j, c_j = _contact_general(s_eff + adhesion * cc, s_eff, kk, shape, c1,
+                                                     tip_r, jeff_sub, adhesion, sub_a, sub_b, sub_c,
+                                                     prony_j, prony_x, state, tip_b, tip_cot)
+                else:
+                    _contact_none(sub_a, sub_b, sub_c, prony_x, state)
+                    f_j, h_j, c_j = 0.0, 0.0, False
+                if attempt == 0 and kidx == 0 and c_j:
+                    new = _exact_entry(kidx, state, sc, ex_kc, mdr, shape, c1, res, mdr_gcum,
+                                       mdr_glob)
+                    if new > 0:
+                        state[:] = bk_state
+                        mdr_el[:, :] = bk_el
+                        mdr_glob[:] = bk_glob
+                        prony_x[:] = bk_prony
+                        if ex_kc[new, 1] > 0.0:
+                            # a stiff contact whose mode the sub-step does not resolve (the
+                            # entry has a dashpot): an inelastic touch at the sub-step's
+                            # start. The contact's impulse brings the tip to the surface's
+                            # rate (the same on every mode of the one generalised mass) and
+                            # the lever by its static response onto the surface (every mode
+                            # by its compliance); the stiff linear contact then starts
+                            # relaxed, the remainder from 0. From the tip above (or in) the
+                            # surface instead, the remainder cancelling the spring's start
+                            # force changes by ~k' g over the sub-step and pumps a
+                            # chattering tip up at every touch.
+                            comp = 0.0
+                            for i in range(n_beam):
+                                comp += 1.0 / beam[i, B_K]
+                            for i in range(n_beam):
+                                y[2 * i] += gap_prev / (comp * beam[i, B_K])
+                                y[2 * i + 1] += gd_prev / n_beam
+                            gap_prev, gd_prev, f_prev = 0.0, 0.0, 0.0
+                        kidx = new
+                        continue
+                if kidx > 0 and not c_j:
+                    # a contact entry's step that ends without contact (a pull-off, or a touch
+                    # that did not take): its stiff linear contact, held to no force at the end
+                    # by the remainder alone, takes a remainder of ~F_lin / (1 - beta) (beta
+                    # -> 1 for a stiff contact: 100-1000x F_lin) and kicks the tip off with
+                    # energy gained. The sub-step once more with the free entry instead, the
+                    # contact law's state as it released the tip, the force linear from its
+                    # start value to 0; from 0 where the entry's contact mode is not resolved
+                    # (a dashpot: a stiff contact unloads within a fraction of the sub-step,
+                    # the ramp's impulse would throw the light tip off).
+                    released = True
+                    if cd > 0.0:
+                        f_prev = 0.0
+                    kidx = 0
+                    continue
+                for i in range(nq):
+                    q[i] = q0[i]
+                r_new = (f_j - f_lin) / den
+                for i in range(nl):
+                    y[i] = yt[i] + ex_tab[kidx, i, c_r1] * r_new
+                if kidx == 0:
+                    for i in range(n_arm):
+                        y[i_arm + i] = 0.0
+                f_prev = f_j
+                gap_prev = gap_lin - cr * r_new
+                gd_prev = gd_lin - crv * r_new
+                if c_j:
+                    contact = True
+                force, h = f_j, h_j
+                kidx = _exact_entry(kidx, state, sc, ex_kc, mdr, shape, c1, res, mdr_gcum,
+                                    mdr_glob)
+                break
+    if not done:
+        # the noise moves the lever: the gap and its rate at the sample's end follow
+        dx, dv = _exact_noise(ex_tab, kidx, y, nl, nq, noise, n, nl, ex_out)
+        gap_prev -= dx
+        gd_prev -= dv
+    state[S_EX_K] = kidx
+    state[S_EX_F] = f_prev
+    state[S_EX_GAP] = gap_prev
+    state[S_EX_GD] = gd_prev
+    for i in range(n_beam):
+        beam_x[i, 0] = y[2 * i]
+        beam_x[i, 1] = y[2 * i + 1]
+    y_d = 0.0
+    for i in range(n_f):
+        filt_x[0, i] = y[2 * n_beam + i]
+    for i in range(n_arm):
+        state[S_EX_W + i] = y[i_arm + i]
+    x_t = 0.0
+    det = res_slope * force
+    for i in range(n_beam):
+        x_t += y[2 * i]
+        det += beam[i, B_SIGMA] * (y[2 * i] - beam[i, B_GAMMA] * b_end)
+    x_t += rigid * b_end + res * force
+    return x_t - b_end, det, force, h, contact, y_d
+
+
 @njit(cache=True, nogil=True)
 def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
                sub_a, sub_b, sub_c, filt_phi, filt_g1, filt_g2, filt_c, filt_xss,
                beam, beam_phi, beam_chol, mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
+               ex_tab, ex_kc, ex_pz, ex_out, ex_zf,
                state, hyst_y, mode_x, prony_x, delay, filt_x, beam_x, mdr_el, mdr_glob,
                stage_velocity, stage_target, stop_deflection, abort_code,
                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
@@ -463,6 +795,14 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
     mdr = sc[P.P_MDR] != 0.0
     mdr_eeff = sc[P.P_MDR_EEFF]
     mdr_scratch = np.zeros(3 * mdr_mat.shape[1] + 1)
+    exact_on = sc[P.P_EXACT] != 0.0
+    ex_work = np.zeros((4, max(ex_tab.shape[1], ex_pz.shape[1])))
+    pend = np.zeros(2 * mode_weight.shape[0])  # piezo mode states at the sample instant
+    nq_ex = ex_pz.shape[1]
+    ex_qs = np.zeros(nq_ex)  # the piezo state at the interval start
+    # the contact's state before a touching sub-step (_exact_sample redoes it when stiff)
+    bk_state, bk_el = np.empty_like(state), np.empty_like(mdr_el)
+    bk_glob, bk_prony = np.empty_like(mdr_glob), np.empty_like(prony_x)
     n_sub = int(sc[P.P_SUBSTEPS])
     hold = int(sc[P.P_THERMAL_HOLD])
     jeff_sub = sc[P.P_JEFF_SUB]
@@ -488,7 +828,7 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
     n_filt = filt_x.shape[1]
     scratch = np.empty(n_filt)
     moving = stage_velocity != 0.0
-    if oscillator and filtered:
+    if oscillator and filtered and not exact_on:
         # both AI channels: the filter's sub-step recursion composed over the sample as
         # weights on the sub-step inputs (the tip's deflection, the piezo's exact path)
         filt_md, filt_wd = _filter_weights(n_sub, filt_phi, filt_g1, filt_g2)
@@ -541,16 +881,20 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
 
         z = 0.0
         zd = 0.0
-        if oscillator:
+        if oscillator and not exact_on:
             for j in range(n_sub):
                 zsub[j] = 0.0
+        if oscillator:
             u_prev = state[S_ZIN_PREV]
         for m in range(n_modes):
             p0 = mode_x[m, 0]
             p1 = mode_x[m, 1]
             z += mode_weight[m] * p0
             zd += mode_weight[m] * p1
-            if oscillator:
+            if exact_on:
+                pend[2 * m] = p0
+                pend[2 * m + 1] = p1
+            if oscillator and not exact_on:
                 # the exact piezo path over the last sample interval (input u_prev held):
                 # per sub-step, weights on this mode's state at its end (params.piezo_substeps)
                 t0 = P.P_PIEZO_TABLE + 3 * m
@@ -660,9 +1004,17 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
             if filtered:
                 for i in range(n_filt):
                     fa[i] = filt_wd[0, i] * u0  # input-driven part of the filter state
+            if exact_on:
+                x1, det1, force, h, contact, _ = _exact_sample(
+                    n, noise, sc, beam, ex_tab, ex_kc, ex_pz, ex_out, pend, u_prev, st_prev,
+                    st_now, drift, tip_side, mdr, shape, c1, tip_r, jeff_sub, adhesion,
+                    sub_a, sub_b, sub_c, prony_j, prony_x, tip_b, tip_cot,
+                    mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv, mdr_eeff, mdr_el, mdr_glob,
+                    mdr_scratch, state, beam_x, filt_x, filtered, ex_work, ex_qs, bk_state,
+                    bk_el, bk_glob, bk_prony)
             left = 0  # sub-steps the current thermal-force draw still holds
             col = 5
-            for j in range(n_sub):
+            for j in range(0 if exact_on else n_sub):
                 th = (j + 1.0) / n_sub
                 zj = zsub[j]
                 stj = st_prev + th * (st_now - st_prev)
@@ -728,7 +1080,26 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
                     for i in range(n_filt):
                         fa[i] += filt_wd[j + 1, i] * u_d
                     u0 = u_d
-            if filtered:
+            if filtered and exact_on:  # the deflection filter is part of the exact system
+                state[S_FU0] = det1 + drift
+                y_d = 0.0
+                for i in range(n_filt):
+                    y_d += filt_c[i] * filt_x[0, i]
+                # z channel: driven by the piezo path over the sample exactly (ex_zf), from
+                # the piezo state at the interval start (ex_work[3], left by _exact_sample)
+                y_z = 0.0
+                for i in range(n_filt):
+                    fb[i] = filt_x[1, i]
+                for i in range(n_filt):
+                    acc = ex_zf[i, n_filt + nq_ex] * u_prev
+                    for c in range(n_filt):
+                        acc += ex_zf[i, c] * fb[c]
+                    for c in range(nq_ex):
+                        acc += ex_zf[i, n_filt + c] * ex_qs[c]
+                    filt_x[1, i] = acc
+                    y_z += filt_c[i] * acc
+                state[S_FU1] = z
+            if filtered and not exact_on:
                 state[S_FU0] = u0
                 y_d = 0.0
                 for i in range(n_filt):
@@ -913,6 +1284,7 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
                sub_a, sub_b, sub_c, filt_phi, filt_g1, filt_g2, filt_c, filt_xss,
                beam, beam_phi, beam_chol, mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
+               ex_tab, ex_kc, ex_pz, ex_out, ex_zf,
                state, hyst_y, mode_x, prony_x, delay, filt_x, beam_x, mdr_el, mdr_glob,
                stage_velocity, stage_target, stop_deflection, abort_code,
                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
@@ -931,6 +1303,7 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                          cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
                          sub_a, sub_b, sub_c, filt_phi, filt_g1, filt_g2, filt_c, filt_xss,
                          beam, beam_phi, beam_chol, mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
+                         ex_tab, ex_kc, ex_pz, ex_out, ex_zf,
                          state, hyst_y, mode_x, prony_x, delay, filt_x, beam_x, mdr_el,
                          mdr_glob,
                          stage_velocity, stage_target, stop_deflection, abort_code,

@@ -124,7 +124,9 @@ class Plant:
         self.material, self.surface_height = material, float(surface_height)
         self.prony_x = np.zeros(self.params.prony_a.shape[0])
         self._reset_mdr()
-        self.state[[K.S_FORCE, K.S_FORCE_PREV, K.S_INDENT, K.S_CONTACT]] = 0.0
+        self.state[[K.S_FORCE, K.S_FORCE_PREV, K.S_INDENT, K.S_CONTACT, K.S_EX_K, K.S_EX_F,
+                    K.S_EX_GAP, K.S_EX_GD]] = 0.0
+        self.state[K.S_EX_W:K.S_EX_W + K.P.EXACT_ARMS] = 0.0
 
     def run(self, ao: np.ndarray, *, stage_velocity: float = 0.0,
             stage_target: float = 0.0, stop_deflection: float = np.inf,
@@ -149,7 +151,8 @@ class Plant:
                      p.prony_j, p.sub_prony_a, p.sub_prony_b, p.sub_prony_c,
                      p.filt_phi, p.filt_g1, p.filt_g2, p.filt_c, p.filt_xss,
                      p.beam, p.beam_phi, p.beam_chol, p.mdr_g, p.mdr_gcum, p.mdr_mat, p.mdr_v,
-                     p.mdr_vinv,
+                     p.mdr_vinv, p.ex_tab, p.ex_kc, p.ex_pz, p.ex_out,
+                     p.ex_zf,
                      self.state, self.hyst_y, self.mode_x, self.prony_x, self.delay, self.filt_x,
                      self.beam_x, self.mdr_el, self.mdr_glob,
                      stage_velocity / self.sample_rate, stage_target, stop_deflection,

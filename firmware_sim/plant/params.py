@@ -55,7 +55,12 @@ P_LOG_CREEP, P_LOG_CREEP_REF = 44, 45
 P_LOG_CREEP_DECAY = 46  # .. 46 + LOG_CREEP_TERMS - 1
 P_Z_DRIFT_RATE = P_LOG_CREEP_DECAY + LOG_CREEP_TERMS
 P_Z_DRIFT_STEP, P_ZSENSOR_NONLIN = P_Z_DRIFT_RATE + 1, P_Z_DRIFT_RATE + 2
-N_SCALARS = P_Z_DRIFT_RATE + 3
+# the exact lever integrator (cantilever.integrator = "exact", `exact_tables`): on, remainder
+# sub-steps per sample in contact, standard normals per sub-step
+P_EXACT, P_EXACT_M, P_EXACT_NL = P_Z_DRIFT_RATE + 3, P_Z_DRIFT_RATE + 4, P_Z_DRIFT_RATE + 5
+# and the material's instantaneous compliance J(0) (1/Pa) and plane-strain modulus E*(0) (Pa)
+P_EXACT_J0, P_EXACT_E0 = P_Z_DRIFT_RATE + 6, P_Z_DRIFT_RATE + 7
+N_SCALARS = P_Z_DRIFT_RATE + 8
 # Columns of the lever's mode table (beam_table), one row per mode: end stiffness k_n (N/m),
 # k_n gamma_n (base drive, N/m), BDF2-fitted mass (kg) and damping (N s/m), thermal force
 # amplitude per standard normal (N), 1/k_eff of the BDF2 step (m/N), base participation
@@ -228,6 +233,11 @@ class PlantParams:
     mdr_mat: np.ndarray  # (contact_mdr.N_MAT_ROWS, n) element law per (sub-)step
     mdr_v: np.ndarray  # (n, n) creep <-> relaxation state conversion
     mdr_vinv: np.ndarray  # (n, n)
+    ex_tab: np.ndarray  # exact lever integrator (ExactTables.tab; empty for "bdf2")
+    ex_kc: np.ndarray  # ExactTables.kc
+    ex_pz: np.ndarray  # ExactTables.pz
+    ex_out: np.ndarray  # ExactTables.out
+    ex_zf: np.ndarray  # ExactTables.zf
 
     @property
     def latency(self) -> int:
@@ -241,6 +251,8 @@ class PlantParams:
         drift = 1 if self.scalars[P_Z_DRIFT_STEP] != 0.0 else 0  # the last column
         if not self.scalars[P_OSCILLATOR]:
             return 2 * (modes - 1) + drift  # quasi-static: two per mode beyond the first
+        if self.scalars[P_EXACT]:  # per sample; the first two in the quasi-static columns
+            return int(self.scalars[P_EXACT_NL]) - 2 + drift
         hold = int(self.scalars[P_THERMAL_HOLD])
         return modes * ((int(self.scalars[P_SUBSTEPS]) + hold - 1) // hold) + drift
 
@@ -306,6 +318,7 @@ def plant_params(config: Config, site: str) -> PlantParams:
 
     # oscillator dynamics: tip mass, air damping, thermal force, sub-steps
     s[P_OSCILLATOR] = 1.0 if config["cantilever.dynamics"] == "oscillator" else 0.0
+    exact = bool(s[P_OSCILLATOR]) and config.get("cantilever.integrator", "bdf2") == "exact"
     s[P_ACTUATES_TIP] = 1.0 if config["piezo.actuates"] == "tip" else 0.0
     w0 = 2 * np.pi * config["cantilever.free_resonance_hz"]
     mass = k / w0**2
@@ -313,7 +326,9 @@ def plant_params(config: Config, site: str) -> PlantParams:
     n_sub = max(1, int(np.ceil(w0 * dt / SUBSTEP_PHASE))) if s[P_OSCILLATOR] else 1
     hs = dt / n_sub
     s[P_SUBSTEPS], s[P_MASS], s[P_DAMPING], s[P_SUBSTEP_DT] = n_sub, mass, damping, hs
-    s[P_MASS_BDF], s[P_DAMPING_BDF] = bdf2_fitted_inertia(mass, damping, k, hs)
+    # (the BDF2 fits only for that integrator)
+    s[P_MASS_BDF], s[P_DAMPING_BDF] = (mass, damping) if exact else bdf2_fitted_inertia(
+        mass, damping, k, hs)
     # the largest divisor of the sub-step count within THERMAL_HOLD: equal groups
     hold = max(d for d in range(1, n_sub + 1)
                if n_sub % d == 0 and (d == 1 or d * hs <= THERMAL_HOLD * (1 + 1e-9)))
@@ -321,17 +336,20 @@ def plant_params(config: Config, site: str) -> PlantParams:
     # white force of two-sided PSD 2 kT c, held over `hold` sub-steps: variance 2 kT c / (hold hs),
     # times the correction that makes the scheme's free variance exactly kT / k
     s[P_THERMAL_FORCE] = np.sqrt(2 * BOLTZMANN * config["cantilever.temperature"] * damping
-                                 / (hold * hs)) * bdf2_thermal_correction(
-        s[P_MASS_BDF], s[P_DAMPING_BDF], k, hs, n_sub, hold, 2 * damping / (hold * hs))
-    btable, b_phi, b_chol, rigid, res, res_slope = beam_table(config, hs, n_sub, hold, dt)
+                                 / (hold * hs)) * (1.0 if exact else bdf2_thermal_correction(
+        s[P_MASS_BDF], s[P_DAMPING_BDF], k, hs, n_sub, hold, 2 * damping / (hold * hs)))
+    btable, b_phi, b_chol, rigid, res, res_slope = beam_table(config, hs, n_sub, hold, dt,
+                                                              fit=not exact)
     s[P_BEAM] = 1.0 if config["cantilever.model"] == "beam" else 0.0
     s[P_BEAM_RIGID], s[P_BEAM_RES], s[P_BEAM_RES_SLOPE] = rigid, res, res_slope
     s[P_MDR] = 1.0 if config["contact.model"] == "mdr" else 0.0
     g, gcum = element_grid(shape, config["cantilever.tip_radius"],
                            config["cantilever.tip_half_angle_deg"],
                            config["contact.mdr_elements"], config["contact.mdr_max_depth"])
+    s[P_EXACT] = 1.0 if exact else 0.0
+    h_contact = dt / EXACT_CONTACT_SUBSTEPS if exact else hs  # the contact's (sub-)step
     m_mat, m_v, m_vinv, _, e_eff = mdr_tables(mat.J0, mat.Ji, mat.tau_i, mat.poisson,
-                                              hs if s[P_OSCILLATOR] else dt)
+                                              h_contact if s[P_OSCILLATOR] else dt)
     s[P_MDR_DX], s[P_MDR_EEFF] = g[1, 0], e_eff
     # adhesion: the work of adhesion splits by the Tabor parameter (relaxed modulus) into a
     # JKR part (the MDR's attached elements) and a DMT part (a constant force 2 pi R w)
@@ -343,13 +361,29 @@ def plant_params(config: Config, site: str) -> PlantParams:
     g = jkr_stretch(g, gcum, jkr * mat.work_of_adhesion, e_relaxed, e_eff)
     s[P_ADHESION] = mat.adhesion_force + (2 * np.pi * config["cantilever.tip_radius"]
                                           * (1.0 - jkr) * mat.work_of_adhesion)
-    sa, sb, scc = prony_coefficients(mat.tau_i, hs)
+    sa, sb, scc = prony_coefficients(mat.tau_i, h_contact)
     s[P_JEFF_SUB] = mat.J0 + float(np.sum(mat.Ji * (sb + scc)))
+    if exact:
+        # the stiffest contact the tables cover: 2 a E*(0) at the element row's edge, in
+        # series with the dropped modes' compliance
+        kc_max = 2.0 * gcum[0, -1] / ((1.0 - mat.poisson**2) * mat.instantaneous_compliance)
+        kc_max = kc_max / (1.0 + kc_max * res)
+        ex = exact_tables(config, dt, kc_max, config["daq.ai_filter_hz"] > 0,
+                          relaxation_spectrum(mat, dt))
+        s[P_EXACT_M], s[P_EXACT_NL] = ex.substeps, ex.noise_columns
+        s[P_EXACT_J0] = mat.instantaneous_compliance
+        s[P_EXACT_E0] = 1.0 / ((1.0 - mat.poisson**2) * mat.instantaneous_compliance)
+        ex_arrays = (ex.tab, ex.kc, ex.pz, ex.out, ex.zf)
+    else:
+        ex_arrays = (np.zeros((1, 1, 1)), np.zeros((1, 7)), np.zeros((3, 1, 2)),
+                     np.zeros((8, 1)), np.zeros((1, 2)))
 
     fc = config["daq.ai_filter_hz"]
     s[P_FILTER] = 1.0 if fc > 0 else 0.0
     f_phi, f_g1, f_g2, f_c, f_xss = anti_alias_filter(fc if fc > 0 else 1.0, hs)
-    table = piezo_substeps(freqs, damps, weights, dt, n_sub) if s[P_OSCILLATOR] else np.zeros(0)
+    # the BDF2 sub-steps' piezo path (the exact integrator has the piezo in its tables)
+    table = (piezo_substeps(freqs, damps, weights, dt, n_sub) if s[P_OSCILLATOR] and not exact
+             else np.zeros(3 * n_sub * len(freqs)))
     return PlantParams(
         scalars=np.concatenate([s, table]), hyst_r=r, hyst_w=w,
         mode_phi=np.array(phis), mode_gamma=np.array(gammas), mode_weight=np.array(weights),
@@ -359,11 +393,14 @@ def plant_params(config: Config, site: str) -> PlantParams:
         filt_phi=f_phi, filt_g1=f_g1, filt_g2=f_g2, filt_c=f_c, filt_xss=f_xss,
         beam=btable, beam_phi=b_phi, beam_chol=b_chol,
         mdr_g=g, mdr_gcum=gcum, mdr_mat=m_mat, mdr_v=m_v, mdr_vinv=m_vinv,
+        ex_tab=ex_arrays[0], ex_kc=ex_arrays[1], ex_pz=ex_arrays[2], ex_out=ex_arrays[3],
+        ex_zf=ex_arrays[4],
     )
 
 
-def beam_table(config: Config, hs: float, n_sub: int, hold: int,
-               dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float, float]:
+def beam_table(config: Config, hs: float, n_sub: int, hold: int, dt: float,
+               fit: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float,
+                                         float]:
     """The lever's modes for the kernel (`cantilever.model`).
 
     "point_mass": one mode, the point mass of stiffness k = `cantilever.spring_constant` at
@@ -375,6 +412,8 @@ def beam_table(config: Config, hs: float, n_sub: int, hold: int,
     Each mode's BDF2 mass and damping are refitted to its exact poles at sub-step hs
     (`bdf2_fitted_inertia`) and its thermal force (PSD 2 kB T c_n, one draw per `hold`
     sub-steps) corrected so its stationary variance is kB T / k_n (`bdf2_thermal_correction`).
+    `fit` False (the exact integrator, which uses only k_n, gamma_n, sigma_n and the free
+    modes' discretisation): the physical mass and damping, no correction.
 
     Returns (table (B, N_BEAM_COLS), Phi (B, 2, 2) and L (B, 2, 2) of each free mode's
     exact per-sample thermal discretisation (`free_cantilever`), 1 - sum gamma_n (the base's
@@ -405,9 +444,10 @@ def beam_table(config: Config, hs: float, n_sub: int, hold: int,
     chols = np.zeros((len(ks), 2, 2))
     for m, (km, fm, qm) in enumerate(zip(ks, fs_, qs, strict=True)):
         damping = mass * 2 * np.pi * fm / qm
-        m_fit, c_fit = bdf2_fitted_inertia(mass, damping, km, hs)
-        thermal = np.sqrt(2 * BOLTZMANN * temp * damping / (hold * hs)) * bdf2_thermal_correction(
-            m_fit, c_fit, km, hs, n_sub, hold, 2 * damping / (hold * hs))
+        m_fit, c_fit = bdf2_fitted_inertia(mass, damping, km, hs) if fit else (mass, damping)
+        thermal = np.sqrt(2 * BOLTZMANN * temp * damping / (hold * hs)) * (
+            bdf2_thermal_correction(m_fit, c_fit, km, hs, n_sub, hold,
+                                    2 * damping / (hold * hs)) if fit else 1.0)
         table[m, B_K], table[m, B_KGAMMA] = km, km * gam[m]
         table[m, B_MASS], table[m, B_DAMP], table[m, B_THERMAL] = m_fit, c_fit, thermal
         table[m, B_INV_KEFF] = 1.0 / (m_fit * alpha**2 + c_fit * alpha + km)
@@ -609,3 +649,321 @@ def free_cantilever(k: float, f0: float, q: float, temperature: float,
     cov = sigma - phi @ sigma @ phi.T
     cov = 0.5 * (cov + cov.T)
     return phi, np.linalg.cholesky(cov)
+
+
+# ---------------------------------------------------------------- exact lever integration
+# (cantilever.integrator = "exact"): the lever's modes, the contact's linear part and the
+# deflection channel's AI filter are one linear system, integrated exactly per (sub-)step by a
+# matrix exponential precomputed for a geometric grid of contact stiffnesses; only the
+# contact's remainder (its deviation from that linear spring) is sub-stepped.
+EXACT_K_RATIO = 1.1  # ratio of neighbouring contact stiffnesses in the table grid
+EXACT_K_MIN = 1e-3  # smallest tabulated contact stiffness, in units of the lever's k
+EXACT_ARMS = 8  # at most this many (the fastest) relaxation terms in the linear contact
+EXACT_CONTACT_SUBSTEPS = 2  # remainder sub-steps per sample in contact (or touching)
+
+
+@dataclass(frozen=True)
+class ExactTables:
+    """Tables of the exact integrator (see `exact_tables`)."""
+
+    tab: np.ndarray  # (G + 1, L, 2 L + Q + 6) per stiffness entry; the last: free, whole sample
+    kc: np.ndarray  # (G + 1, 5 + A): the entry's static spring k_inf (N/m), dashpot c'
+    # (N s/m), the tip's response to the remainder's end value: position c1 (m/N), velocity
+    # c1v (m/(N s)); beta (the linear force's response to it), the stiffness band (N/m) the
+    # entry is kept for, the A arms' k_i (N/m)
+    pz: np.ndarray  # (3, Q, Q + 1): piezo map over a sub-step, over a sample, and back
+    out: np.ndarray  # (8, max(L, Q)): rows X~ and X~' over Y; z, b, z', b' over q; [6]:
+    # first arm index in Y, number of arms
+    zf: np.ndarray  # (F, F + Q + 1): the z channel's filter over a sample (exact)
+    substeps: int  # M, remainder sub-steps per sample in contact
+    noise_columns: int  # standard normals per sub-step (L)
+
+
+def _lever_physics(config: Config) -> tuple[np.ndarray, ...]:
+    """The lever's modes as `beam_table` builds them, physical (not BDF2-fitted): end
+    stiffness k_n (N/m), the one generalised mass (kg), damping c_n (N s/m), gamma_n, sigma_n,
+    and (rigid, residual, residual_slope)."""
+    k = config["cantilever.spring_constant"]
+    f1 = config["cantilever.free_resonance_hz"]
+    if config["cantilever.model"] == "beam":
+        bm = beam_modes()
+        ks, fs_ = k * bm.stiffness_ratio, f1 * bm.freq_ratio
+        qs = np.array([config["cantilever.quality_factor"],
+                       *config["cantilever.higher_modes_quality_factor"]])
+        gam, sig = bm.participation, bm.slope_factor
+        extra = (float(1.0 - gam.sum()), bm.residual / k, bm.residual_slope / k)
+    else:
+        ks, fs_ = np.array([k]), np.array([f1])
+        qs = np.array([config["cantilever.quality_factor"]])
+        gam, sig = np.ones(1), np.ones(1)
+        extra = (0.0, 0.0, 0.0)
+    mass = ks[0] / (2 * np.pi * fs_[0]) ** 2
+    damp = mass * 2 * np.pi * fs_ / qs
+    return ks, mass, damp, gam, sig, extra
+
+
+def exact_tables(config: Config, dt: float, k_max: float, filtered: bool,
+                 relaxation: tuple[float, np.ndarray, np.ndarray]) -> ExactTables:
+    """The exact lever integrator's tables for sample interval dt (s).
+
+    Continuous system, state Y = (y_n, y_n' per lever mode (absolute modal coordinates, m),
+    the deflection channel's filter states, the contact's fast relaxation states w_i (m))
+    driven by the piezo's modes q (exact path, the input u held) and the inputs: stage height
+    s (m, linear over a step), the contact remainder R (N, linear over a step), the
+    deflection drift d (m, held). The tip force is F = F_lin + R with the linear
+    viscoelastic contact of the table entry on the gap g = s_full - X~ (X~ = sum y_n +
+    rigid b; b = -z tip-scanning, or s_full = s + z sample-scanning):
+        F_lin = k_inf g + c' g' + sum_i k_i w_i,   w_i' = -w_i / rho_i + g',
+    i.e. a disc of contact radius a: k = 2 a E (the relaxation modulus E*(t) = E_inf +
+    sum E_i exp(-t/rho_i); relaxation times beyond 20 samples count as springs here, their
+    slow relaxation is left to the remainder), in series with the dropped modes' compliance;
+        M y_n'' + c_n y_n' + k_n y_n = k_n gamma_n b + F + thermal force (PSD 2 kB T c_n),
+        filter input det + d, det = sum sigma_n (y_n - gamma_n b) + residual_slope F.
+    `relaxation` = (E_inf, E_i, rho_i) (Pa, Pa, s; plane-strain moduli).
+    Per entry (column blocks of `tab`): Phi_YY, Phi_Yq, the responses to u, s at the step's
+    start and end, R at its start and end, d, then S (its significant columns) with S S^T
+    the thermal noise covariance over a whole sample (Van Loan; added at the sample's end).
+    Grid: instantaneous stiffness 0, then k_lever EXACT_K_MIN EXACT_K_RATIO^i up to k_max;
+    step dt / EXACT_CONTACT_SUBSTEPS;
+    the last entry k = 0 over the whole sample (out of contact)."""
+    from scipy.signal import butter, zpk2ss
+
+    ks, mass, damp, gam, sig, (rigid, res, res_slope) = _lever_physics(config)
+    nb = ks.size
+    freqs = np.array([config["piezo.resonance_hz"], *config["piezo.higher_modes_hz"]])
+    damps = np.array([config["piezo.damping_ratio"], *config["piezo.higher_modes_damping"]])
+    higher = config["piezo.higher_modes_weight"]
+    wts = np.array([1.0 - sum(higher), *higher])
+    npz = freqs.size
+    nq = 2 * npz
+    tip_side = config["piezo.actuates"] == "tip"
+    if filtered:
+        fa, fb, _, _ = zpk2ss(*butter(FILTER_ORDER, 2 * np.pi * config["daq.ai_filter_hz"],
+                                      analog=True, output="zpk"))
+        nf = fa.shape[0]
+    else:
+        nf = 0
+    e_inf, e_i, rho_i = relaxation
+    fast = rho_i < 20 * dt
+    if np.sum(fast) > EXACT_ARMS:  # the slower ones count as springs
+        fast = fast & (rho_i <= np.sort(rho_i[fast])[EXACT_ARMS - 1])
+    e_static = e_inf + float(np.sum(e_i[~fast]))
+    e_arm, rho_arm = e_i[fast], rho_i[fast]
+    e0 = e_inf + float(np.sum(e_i))  # E*(0)
+    na = e_arm.size
+    ia = 2 * nb + nf  # first arm state
+    nl = ia + na
+    temp = config["cantilever.temperature"]
+    zrow = np.zeros(nq)
+    zrow[0::2] = wts
+    brow = -zrow if tip_side else np.zeros(nq)  # base b from q
+    srow = np.zeros(nq) if tip_side else zrow  # piezo part of the surface
+    xrow = np.zeros(nl)
+    xrow[0:2 * nb:2] = 1.0
+    xvrow = np.zeros(nl)
+    xvrow[1:2 * nb:2] = 1.0
+
+    def gains(kp: float) -> tuple[float, np.ndarray]:
+        """(k_inf, k_i) of the entry of instantaneous stiffness kp (series included)."""
+        kc = kp / (1.0 - kp * res)  # the contact alone
+        a2 = kc / e0 / (1.0 + kc * res)  # 2 a, scaled for the series compliance
+        return a2 * e_static, a2 * e_arm
+
+    def dashpot(kp: float, h: float) -> float:
+        """Damping (N s/m) in parallel with the contact spring: none while the coupled contact
+        mode is resolved by the step (omega h <= pi), critical from omega h = 2 pi on (a
+        stiff contact, e.g. sapphire's ~2 MHz mode at 10 us steps, then follows quasi-
+        statically, as the BDF2 kernel's L-stability made it; its ringing is not resolved)."""
+        om = np.sqrt((kp + ks[0]) / mass)
+        zeta = float(np.clip((om * h - np.pi) / np.pi, 0.0, 1.0))
+        return 2.0 * zeta * np.sqrt(kp * mass)
+
+    def augmented(kp: float, cd: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """The system over a step of h, as one matrix on the augmented state
+        (Y, q, u, d, s, R, s rate, R rate); s and R ramp from their start values by their
+        rates (the step's differences, / h). And the Van Loan matrix of the thermal noise."""
+        n = nl + nq
+        nn = n + 6
+        iu, i_d, i_s, i_r, i_sr, _ = range(n, nn)
+        aug = np.zeros((nn, nn))
+        grow = np.zeros(nn)  # the gap g = s_full - X~
+        grow[:nl] -= xrow
+        grow[nl:n:2] += (srow - rigid * brow)[0::2]
+        grow[i_s] += 1.0
+        gdrow = np.zeros(nn)  # its rate
+        gdrow[:nl] -= xvrow
+        gdrow[nl + 1:n:2] += (srow - rigid * brow)[0::2]
+        gdrow[i_sr] += 1.0 / h
+        k_inf, k_arm = gains(kp)
+        frow = k_inf * grow + cd * gdrow
+        frow[ia:nl] += k_arm
+        frow[i_r] += 1.0
+        for m in range(nb):
+            iy, iv = 2 * m, 2 * m + 1
+            aug[iy, iv] = 1.0
+            aug[iv, iy] -= ks[m] / mass
+            aug[iv, iv] -= damp[m] / mass
+            aug[iv, nl:n:2] += ks[m] * gam[m] * brow[0::2] / mass
+            aug[iv] += frow / mass
+        if nf:
+            # det = sum sigma (y - gamma b) + res_slope F, into the filter
+            drow = res_slope * frow
+            drow[0:2 * nb:2] += sig
+            drow[nl:n:2] -= float(np.sum(sig * gam)) * brow[0::2]
+            drow[i_d] += 1.0
+            sl = slice(2 * nb, ia)
+            aug[sl, sl] += fa
+            aug[sl] += np.outer(fb[:, 0], drow)
+        for i in range(na):
+            aug[ia + i] = gdrow
+            aug[ia + i, ia + i] -= 1.0 / rho_arm[i]
+        for m in range(npz):
+            w = 2 * np.pi * freqs[m]
+            iq = nl + 2 * m
+            aug[iq, iq + 1] = 1.0
+            aug[iq + 1, iq] = -w * w
+            aug[iq + 1, iq + 1] = -2 * damps[m] * w
+            aug[iq + 1, iu] = w * w
+        aug[i_s, i_sr] = 1.0 / h
+        aug[i_r, i_r + 2] = 1.0 / h
+        # thermal noise covariance of Y over the step (Van Loan), W = diag(2 kB T c_n)
+        al = aug[:nl, :nl]
+        g = np.zeros((nl, nb))
+        for m in range(nb):
+            g[2 * m + 1, m] = 1.0 / mass
+        vl = np.zeros((2 * nl, 2 * nl))
+        vl[:nl, :nl] = -al
+        vl[:nl, nl:] = g @ np.diag(2 * BOLTZMANN * temp * damp) @ g.T
+        vl[nl:, nl:] = al.T
+        return aug, vl
+
+    def entries(kps: np.ndarray, h: float, noise: bool) -> tuple[np.ndarray, ...]:
+        """Per stiffness: the table block without S, the noise factors (eigenvalues, vectors
+        of the covariance), the kc rows; the piezo's (Phi, Gamma u) over h."""
+        n = nl + nq
+        cds = np.array([dashpot(kp, h) for kp in kps])
+        mats = [augmented(kp, cd, h) for kp, cd in zip(kps, cds, strict=True)]
+        e = _expm_batch(np.array([m[0] for m in mats]) * h)
+        lam = vec = None
+        if noise:
+            # Van Loan over h / 64 (its exp(-A h) block stays finite for a stiff contact),
+            # then doubled: Q(2 t) = Q(t) + Phi(t) Q(t) Phi(t)^T
+            hv = h / 64
+            ev = _expm_batch(np.array([m[1] for m in mats]) * hv)
+            cov = np.swapaxes(ev[:, nl:, nl:], 1, 2) @ ev[:, :nl, nl:]
+            phi_v = np.swapaxes(ev[:, nl:, nl:], 1, 2)
+            for _ in range(6):
+                cov = cov + phi_v @ cov @ np.swapaxes(phi_v, 1, 2)
+                phi_v = phi_v @ phi_v
+            cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+            lam, vec = np.linalg.eigh(cov)
+        gu, gd, gs, gr, gsd, grd = (e[:, :n, n + i] for i in range(6))
+        tab = np.concatenate([e[:, :nl, :nl], e[:, :nl, nl:n], gu[:, :nl, None],
+                              (gs - gsd)[:, :nl, None], gsd[:, :nl, None],
+                              (gr - grd)[:, :nl, None], grd[:, :nl, None], gd[:, :nl, None]],
+                             axis=2)
+        c1 = grd[:, :nl] @ xrow
+        c1v = grd[:, :nl] @ xvrow
+        rows = []
+        for i, (kp, cd) in enumerate(zip(kps, cds, strict=True)):
+            k_inf, k_arm = gains(kp)
+            # F_lin at a step's end falls by beta per unit of the remainder's end value
+            beta = k_inf * c1[i] + cd * c1v[i] - float(k_arm @ grd[i, ia:nl])
+            # kept while the contact's stiffness is within 3/4 of a grid step of the entry's
+            lo_b, hi_b = kp * EXACT_K_RATIO**-0.75, kp * EXACT_K_RATIO**0.75
+            rows.append([k_inf, cd, c1[i], c1v[i], beta, lo_b, hi_b, *k_arm])
+        return tab, lam, vec, np.array(rows), e[0, nl:n, nl:n], gu[0, nl:n]
+
+    m_sub = EXACT_CONTACT_SUBSTEPS
+    hc = dt / m_sub
+    k = config["cantilever.spring_constant"]
+    lo = EXACT_K_MIN * k
+    n_grid = max(1, int(np.ceil(np.log(max(k_max, lo) / lo) / np.log(EXACT_K_RATIO)))) + 1
+    kps = np.concatenate([[0.0], lo * EXACT_K_RATIO ** np.arange(n_grid)])
+    tab_c, _, _, kc_c, pphi, _ = entries(kps, hc, False)
+    tab_s, lam_s, vec_s, kc_s, pphi_s, pgu_s = entries(np.concatenate([kps, [0.0]]), dt, True)
+    # the thermal noise is added once per sample, with its exact covariance over the sample
+    # for the entry in use at its end (the remainder does not act on it within the sample)
+    lam, vec = lam_s, vec_s
+    # noise: the covariance's significant directions only (std above 1e-6 of the largest)
+    keep = max(2, int(np.max(np.sum(lam > 1e-12 * lam.max(axis=1, keepdims=True), axis=1))))
+    order = np.argsort(-lam, axis=1)[:, :keep]
+    lam_k = np.take_along_axis(lam, order, axis=1)
+    vec_k = np.take_along_axis(vec, order[:, None, :], axis=2)
+    sq = vec_k * np.sqrt(np.clip(lam_k, 0.0, None))[:, None, :]
+    tab = np.concatenate([np.concatenate([tab_c, tab_s[-1:]]), sq], axis=2)
+    kc = np.concatenate([kc_c, kc_s[-1:]])
+    _, _, _, _, _, pgu = entries(np.zeros(1), hc, False)
+    # piezo: over a sub-step, over a sample, and the state at the interval start from its
+    # end p and the held input u: q0 = Phi(dt)^-1 (p - Gamma u)
+    pz = np.zeros((3, nq, nq + 1))
+    pz[0, :, :nq], pz[0, :, nq] = pphi, pgu
+    pz[1, :, :nq], pz[1, :, nq] = pphi_s, pgu_s
+    back = np.linalg.inv(pphi_s)
+    pz[2, :, :nq], pz[2, :, nq] = back, -back @ pgu_s
+    # the z channel's AI filter over a sample, driven by the piezo path exactly: its state at
+    # the end from its start, the piezo state at the interval start and the held input
+    zf = np.zeros((max(nf, 1), max(nf, 1) + nq + 1))
+    if nf:
+        az = np.zeros((nf + nq + 1, nf + nq + 1))
+        az[:nf, :nf] = fa
+        az[:nf, nf:nf + nq] = np.outer(fb[:, 0], zrow)
+        for m in range(npz):
+            w = 2 * np.pi * freqs[m]
+            iq = nf + 2 * m
+            az[iq, iq + 1] = 1.0
+            az[iq + 1, iq] = -w * w
+            az[iq + 1, iq + 1] = -2 * damps[m] * w
+            az[iq + 1, nf + nq] = w * w
+        zf = _expm_batch(az[None] * dt)[0, :nf, :]
+    out = np.zeros((8, max(nl, nq)))
+    out[0, :nl] = xrow
+    out[1, :nl] = xvrow
+    out[2, :nq] = zrow
+    out[3, :nq] = brow
+    out[4, 1:nq:2] = zrow[0::2]  # piezo velocity
+    out[5, 1:nq:2] = brow[0::2]  # base velocity
+    out[6, 0] = ia  # first relaxation state in Y
+    out[6, 1] = na
+    return ExactTables(tab=np.ascontiguousarray(tab), kc=np.ascontiguousarray(kc), pz=pz,
+                       out=out, zf=np.ascontiguousarray(zf), substeps=m_sub,
+                       noise_columns=keep)
+
+
+def relaxation_spectrum(mat: Material, dt: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """The plane-strain relaxation modulus E*(t) = E_inf + sum E_i exp(-t/rho_i) of a Prony
+    creep compliance (contact_mdr.mdr_tables): (E_inf Pa, E_i Pa, rho_i s)."""
+    from firmware_sim.plant.contact_mdr import M_DECAY, M_E
+
+    m, _, _, e_inf, _ = mdr_tables(mat.J0, mat.Ji, mat.tau_i, mat.poisson, dt)
+    return e_inf, m[M_E].copy(), dt / m[M_DECAY]
+
+
+def _expm_batch(a: np.ndarray) -> np.ndarray:
+    """exp of a stack of square matrices (G, n, n): each balanced by its own diagonal
+    similarity (scipy.linalg.matrix_balance: lever and piezo velocities are ~1e5 times their
+    positions) and scaled by its own power of two, then a degree-18 Taylor polynomial (the
+    scaled norm <= 1/2: truncation below 1e-22 relative) and squaring, members of equal
+    scaling together."""
+    from scipy.linalg import matrix_balance
+
+    g, n = a.shape[0], a.shape[-1]
+    scales = np.ones((g, n))
+    b = np.empty_like(a)
+    for i in range(g):
+        _, (sc_i, _) = matrix_balance(a[i], permute=False, separate=True)
+        scales[i] = sc_i
+        b[i] = a[i] * (1.0 / sc_i)[:, None] * sc_i[None, :]
+    norms = np.max(np.sum(np.abs(b), axis=1), axis=1)
+    sqs = np.maximum(0, np.ceil(np.log2(np.maximum(norms, 1e-300) / 0.5))).astype(int)
+    out = np.empty_like(a)
+    for sq in np.unique(sqs):
+        idx = np.flatnonzero(sqs == sq)
+        x = b[idx] / 2.0**sq
+        e = np.broadcast_to(np.eye(n), x.shape).copy()
+        for d in range(18, 0, -1):  # Horner: I + x/1 (I + x/2 (I + ...))
+            e = np.eye(n) + (x @ e) / d
+        for _ in range(sq):
+            e = e @ e
+        out[idx] = e
+    return out * scales[:, :, None] * (1.0 / scales)[:, None, :]

@@ -1,10 +1,13 @@
 """Emulator throughput and realtime pacing.
 
 Prints, in one run:
-- simulated samples per second of the full plant (freerun, one core), default (the realistic
-  bench; in contact, and out of contact) and the seed's idealisation (configs/seed_ideal.toml),
-  next to the pure-Python form of the very same per-sample step (`step_block` and every helper
-  it calls interpreted: `.py_func`), and their ratio;
+- simulated samples per second of the full plant (freerun, one core), default (the as-built
+  bench, every physics feature on; in contact, and out of contact) and the seed's idealisation
+  (configs/seed_ideal.toml), next to the pure-Python form of the very same per-sample step
+  (`step_block` and every helper it calls interpreted: `.py_func`), and their ratio;
+- the default bench with the other lever integrator (`cantilever.integrator`: "bdf2", the
+  BDF2 sub-steps, against "exact", the precomputed matrix exponentials) in the same run, in
+  contact: MS/s of each and their ratio;
 - a realtime run at 100 kS/s in the target process: overruns and task execution time (TET);
 - the realtime check at the default 50 kS/s: zero overruns over 2 s, free and in contact with
   the PDMS surface under broadband drive (exit status 1 if not).
@@ -74,7 +77,17 @@ def main() -> None:
           f"{pure_cpu:,.0f} | 1 |")
     print(f"| compiled (numba), freerun, one core | {compiled:,.0f} | {compiled / pure:,.0f}x | "
           f"{compiled_cpu:,.0f} | {compiled_cpu / pure_cpu:,.0f}x |")
-    print(f"\ncompiled plant = {compiled / fs_rate:.1f}x real time at {fs_rate / 1e3:g} kS/s "
+    other = "exact" if config["cantilever.integrator"] == "bdf2" else "bdf2"
+    alt, alt_cpu = samples_per_second(config.replace(**{"cantilever.integrator": other}),
+                                      1_000_000, block)
+    print(f"| compiled, cantilever.integrator = {other!r}, freerun, one core | {alt:,.0f} | "
+          f"{alt / pure:,.0f}x | {alt_cpu:,.0f} | {alt_cpu / pure_cpu:,.0f}x |")
+    ex, ex_cpu, bd, bd_cpu = ((alt, alt_cpu, compiled, compiled_cpu) if other == "exact" else
+                              (compiled, compiled_cpu, alt, alt_cpu))
+    print(f"\nin contact, every physics feature of the default bench on: exact integrator "
+          f"{ex_cpu / 1e6:.3f} MS/s, BDF2 {bd_cpu / 1e6:.3f} MS/s per CPU second; exact / BDF2 "
+          f"{ex / bd:.2f}x (wall), {ex_cpu / bd_cpu:.2f}x (CPU)")
+    print(f"compiled plant = {compiled / fs_rate:.1f}x real time at {fs_rate / 1e3:g} kS/s "
           f"(wall), {compiled_cpu / fs_rate:.1f}x per CPU second")
     # out of contact (force curves, approach, lift between map pixels): the solver-free path
     free, free_cpu = samples_per_second(config, 1_000_000, block, offset=-2.0)
