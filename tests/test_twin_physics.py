@@ -146,6 +146,30 @@ def test_oscillator_matches_a_fine_step_reference(realistic, site, n, integrator
     assert np.sqrt(np.mean(err**2)) / dynamic < 0.005
 
 
+@pytest.mark.parametrize("integrator", [
+    "bdf2",
+    pytest.param("exact", marks=pytest.mark.xfail(
+        strict=True, reason="known defect of the opt-in exact integrator: a tip chattering "
+        "at the DMT step of an adhesive soft contact gains energy (8.6 nm against the "
+        "reference, docs/emulator.md)"))])
+def test_adhesive_force_curve_on_pdms_matches_the_fine_step_reference(realistic, integrator):
+    """A force curve on PDMS with DMT adhesion (extension through the snap-in, where the tip
+    chatters on the surface, to 60 nm of z and 16 nm of deflection, and the retract through the pull-off): the
+    plant's deflection equals the independent ODE solution to 1.5 nm (max; the DMT force
+    step at h = 0 makes the touch a discontinuity) and 0.2 nm (rms). A map pixel's static
+    indentation is read from such curves."""
+    cfg = realistic.replace(**QUIET, **{"piezo.hysteresis_width": 0.0,
+                                        "cantilever.integrator": integrator})
+    n = 3000
+    ao = np.concatenate([np.linspace(-0.3, 1.2, n // 2), np.linspace(1.2, -0.6, n - n // 2)])
+    r = fs.simulate(cfg, ao, site="pdms")
+    ref, _ = reference_chain(cfg, "pdms", ao)
+    assert np.ptp(ref) > 10e-9 and np.count_nonzero(r.force) > n // 2  # it really indents
+    err = r.true_deflection - ref
+    assert np.max(np.abs(err)) < 1.5e-9
+    assert np.sqrt(np.mean(err**2)) < 0.2e-9
+
+
 @pytest.fixture(scope="module")
 def stage_approach(realistic):
     """The coarse stage lifts sapphire (no adhesion: see above) into the tip at z_speed from
