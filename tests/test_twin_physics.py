@@ -155,9 +155,9 @@ def test_oscillator_matches_a_fine_step_reference(realistic, site, n, integrator
 def test_adhesive_force_curve_on_pdms_matches_the_fine_step_reference(realistic, integrator):
     """A force curve on PDMS with DMT adhesion (extension through the snap-in, where the tip
     chatters on the surface, to 60 nm of z and 16 nm of deflection, and the retract through
-    the pull-off): the plant's deflection equals the independent ODE solution to 1.5 nm (max; the DMT force
-    step at h = 0 makes the touch a discontinuity) and 0.2 nm (rms). A map pixel's static
-    indentation is read from such curves."""
+    the pull-off): the plant's deflection equals the independent ODE solution to 1.5 nm
+    (max; the DMT force step at h = 0 makes the touch a discontinuity) and 0.2 nm (rms). A
+    map pixel's static indentation is read from such curves."""
     cfg = realistic.replace(**QUIET, **{"piezo.hysteresis_width": 0.0,
                                         "cantilever.integrator": integrator})
     n = 3000
