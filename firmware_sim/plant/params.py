@@ -702,6 +702,19 @@ def _lever_physics(config: Config) -> tuple[np.ndarray, ...]:
     return ks, mass, damp, gam, sig, extra
 
 
+def _piezo_modes_into(a: np.ndarray, i0: int, iu: int, freqs, damps) -> None:
+    """Write the piezo's modes (position, rate; natural frequencies `freqs` Hz, damping ratios
+    `damps`, unit static gain from the held input) into the system matrix `a`: mode m's
+    states at i0 + 2m, i0 + 2m + 1, the input's state at iu."""
+    for m in range(len(freqs)):
+        w = 2 * np.pi * freqs[m]
+        iq = i0 + 2 * m
+        a[iq, iq + 1] = 1.0
+        a[iq + 1, iq] = -w * w
+        a[iq + 1, iq + 1] = -2 * damps[m] * w
+        a[iq + 1, iu] = w * w
+
+
 def exact_tables(config: Config, dt: float, k_max: float, filtered: bool,
                  relaxation: tuple[float, np.ndarray, np.ndarray]) -> ExactTables:
     """The exact lever integrator's tables for sample interval dt (s).
@@ -817,13 +830,7 @@ def exact_tables(config: Config, dt: float, k_max: float, filtered: bool,
         for i in range(na):
             aug[ia + i] = gdrow
             aug[ia + i, ia + i] -= 1.0 / rho_arm[i]
-        for m in range(npz):
-            w = 2 * np.pi * freqs[m]
-            iq = nl + 2 * m
-            aug[iq, iq + 1] = 1.0
-            aug[iq + 1, iq] = -w * w
-            aug[iq + 1, iq + 1] = -2 * damps[m] * w
-            aug[iq + 1, iu] = w * w
+        _piezo_modes_into(aug, nl, iu, freqs, damps)
         aug[i_s, i_sr] = 1.0 / h
         aug[i_r, i_r + 2] = 1.0 / h
         # thermal noise covariance of Y over the step (Van Loan), W = diag(2 kB T c_n)
@@ -908,13 +915,7 @@ def exact_tables(config: Config, dt: float, k_max: float, filtered: bool,
         az = np.zeros((nf + nq + 1, nf + nq + 1))
         az[:nf, :nf] = fa
         az[:nf, nf:nf + nq] = np.outer(fb[:, 0], zrow)
-        for m in range(npz):
-            w = 2 * np.pi * freqs[m]
-            iq = nf + 2 * m
-            az[iq, iq + 1] = 1.0
-            az[iq + 1, iq] = -w * w
-            az[iq + 1, iq + 1] = -2 * damps[m] * w
-            az[iq + 1, nf + nq] = w * w
+        _piezo_modes_into(az, nf, nf + nq, freqs, damps)
         zf = _expm_batch(az[None] * dt)[0, :nf, :]
     out = np.zeros((8, max(nl, nq)))
     out[0, :nl] = xrow

@@ -10,6 +10,8 @@ force). Pure functions, SI units (N, m).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -168,6 +170,37 @@ def jkr_indentation(contact_radius: ArrayLike, *, tip_radius: float, work_of_adh
         6.0 * np.pi * float(work_of_adhesion) * a / kk)
 
 
+def jkr_table(h: float, geometry: Callable, table_points: int = 4001) -> tuple:
+    """The tables `jkr_stiffness_ratio` works on at the indentation h (m), for the tip's
+    f(h) (m -> m^2): log-spaced depths h0 (m), f'(h0), the radius a = f'/2 (m), da/dh0 and
+    f'(h); made once per indentation, shared by every modulus (and by the map kernel)."""
+    h0 = np.geomspace(1e-4 * h, 4.0 * h, int(table_points))
+    fp = np.gradient(geometry(h0), h0)
+    a_tab = 0.5 * fp
+    da_tab = np.gradient(a_tab, h0)
+    fp_h = float(np.interp(h, h0, fp))
+    return h0, fp, a_tab, da_tab, fp_h
+
+
+def jkr_point(h: float, w: float, ei: float, table: tuple) -> tuple[float, float]:
+    """(stiffness ratio, JKR contact radius in m) of `jkr_stiffness_ratio` at indentation h
+    (m), work of adhesion w (J/m^2) and contact modulus ei (Pa), on its `jkr_table`."""
+    h0, _, a_tab, da_tab, fp_h = table
+    depth = h0 - np.sqrt(2 * np.pi * w * a_tab / ei)
+    if depth[0] >= h or depth[-1] < h:
+        raise ValueError(f"indentation {h * 1e9:.3g} nm is outside the JKR table")
+    # the stable branch: depth increasing in h0; take the last crossing
+    k = int(np.nonzero((depth[:-1] < h) & (depth[1:] >= h))[0][-1])
+    x = (h - depth[k]) / (depth[k + 1] - depth[k])
+    ai = a_tab[k] + x * (a_tab[k + 1] - a_tab[k])
+    dai = da_tab[k] + x * (da_tab[k + 1] - da_tab[k])
+    num = ei * 2 * ai - 1.5 * np.sqrt(8 * np.pi * w * ei * ai) * dai
+    den = 1.0 - 0.5 * np.sqrt(2 * np.pi * w / (ei * ai)) * dai
+    if den <= 0 or num <= 0:
+        raise ValueError("the JKR contact is past its stable branch at this indentation")
+    return num / den / (ei * fp_h), ai
+
+
 def jkr_stiffness_ratio(indentation: float, *, tip_radius: float, work_of_adhesion: float,
                         contact_modulus: ArrayLike, shape: str = "paraboloid",
                         tip_half_angle_deg: float = 0.0,
@@ -190,29 +223,13 @@ def jkr_stiffness_ratio(indentation: float, *, tip_radius: float, work_of_adhesi
     e = np.atleast_1d(e)
     w, h = float(work_of_adhesion), float(indentation)
     f = geometry_function(shape, tip_radius=tip_radius, tip_half_angle_deg=tip_half_angle_deg)
-    h0 = np.geomspace(1e-4 * h, 4.0 * h, int(table_points))
-    fp = np.gradient(f(h0), h0)
-    a_tab = 0.5 * fp
-    da_tab = np.gradient(a_tab, h0)
-    fp_h = float(np.interp(h, h0, fp))
+    table = jkr_table(h, f, table_points)
     if w <= 0:
-        ratio, a = np.ones_like(e), np.full_like(e, 0.5 * fp_h)
+        ratio, a = np.ones_like(e), np.full_like(e, 0.5 * table[4])
     else:
         ratio, a = np.empty_like(e), np.empty_like(e)
         for i, ei in enumerate(e):
-            depth = h0 - np.sqrt(2 * np.pi * w * a_tab / ei)
-            if depth[0] >= h or depth[-1] < h:
-                raise ValueError(f"indentation {h * 1e9:.3g} nm is outside the JKR table")
-            # the stable branch: depth increasing in h0; take the last crossing
-            k = int(np.nonzero((depth[:-1] < h) & (depth[1:] >= h))[0][-1])
-            x = (h - depth[k]) / (depth[k + 1] - depth[k])
-            ai = a_tab[k] + x * (a_tab[k + 1] - a_tab[k])
-            dai = da_tab[k] + x * (da_tab[k + 1] - da_tab[k])
-            num = ei * 2 * ai - 1.5 * np.sqrt(8 * np.pi * w * ei * ai) * dai
-            den = 1.0 - 0.5 * np.sqrt(2 * np.pi * w / (ei * ai)) * dai
-            if den <= 0 or num <= 0:
-                raise ValueError("the JKR contact is past its stable branch at this indentation")
-            ratio[i], a[i] = num / den / (ei * fp_h), ai
+            ratio[i], a[i] = jkr_point(h, w, ei, table)
     if scalar:
         return float(ratio[0]), float(a[0])
     return ratio, a

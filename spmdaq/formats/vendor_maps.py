@@ -233,45 +233,6 @@ def write_vendor_map(path: str | Path, vf: VendorFile, out: dict[str, Any]) -> N
         raise
 
 
-class _Progress:
-    """`progress(done, n)`: a rich bar of the fitted curves on stderr (a terminal only; not
-    with -q), as `spmdaq analyze MAP.h5` shows its pixels."""
-
-    def __init__(self, quiet: bool = False):
-        self.quiet = quiet or not sys.stderr.isatty()
-        self._bar = None
-        self._task = None
-
-    def __enter__(self) -> _Progress:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._bar is not None:
-            self._bar.stop()
-
-    def __call__(self, done: int, n: int) -> None:
-        if self.quiet:
-            return
-        if self._bar is None:
-            from rich.console import Console
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self._bar = Progress(TextColumn("fitting curves"), BarColumn(),
-                                 MofNCompleteColumn(), TextColumn("ETA"),
-                                 TimeRemainingColumn(), TimeElapsedColumn(),
-                                 console=Console(stderr=True))
-            self._bar.start()
-            self._task = self._bar.add_task("fit", total=n)
-        self._bar.update(self._task, completed=done)
-
-
 def cmd_analyze_vendor_map(args: argparse.Namespace, vf: VendorFile, settings: VendorSettings,
                            console) -> int:
     """`spmdaq analyze FILE.jpk-force-map`: per-pixel fits on Dask, the map record at --out
@@ -283,7 +244,10 @@ def cmd_analyze_vendor_map(args: argparse.Namespace, vf: VendorFile, settings: V
         print(f"spmdaq analyze: {out_path} exists: not overwritten (give another --out)",
               file=sys.stderr)
         return 1
-    with _Progress(quiet=getattr(args, "quiet", False)) as progress:
+    from spmdaq.measure.view import CountProgress
+
+    quiet = getattr(args, "quiet", False) or not sys.stderr.isatty()  # a terminal only
+    with CountProgress("fitting curves", quiet=quiet) as progress:
         out = analyze_vendor_map(vf, settings, scheduler=getattr(args, "scheduler", None),
                                  workers=getattr(args, "workers", None),
                                  phases=getattr(args, "phases", None), progress=progress)

@@ -65,47 +65,6 @@ class MapProgress:
                 self.console.print(f"· {text}")
 
 
-class AnalysisProgress:
-    """`progress(done, n)` of `analyze_map`: a rich progress bar of the analysed pixels (on
-    stderr; nothing with `quiet`)."""
-
-    def __init__(self, quiet: bool = False, console=None):
-        from rich.console import Console
-
-        self.quiet = quiet
-        self.console = console or Console(stderr=True)
-        self._progress = None
-        self._task = None
-
-    def __enter__(self) -> AnalysisProgress:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._progress is not None:
-            self._progress.stop()
-
-    def __call__(self, done: int, n: int) -> None:
-        if self.quiet:
-            return
-        if self._progress is None:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self._progress = Progress(TextColumn("analysing pixels"), BarColumn(),
-                                      MofNCompleteColumn(), TextColumn("ETA"),
-                                      TimeRemainingColumn(), TimeElapsedColumn(),
-                                      console=self.console, transient=False)
-            self._progress.start()
-            self._task = self._progress.add_task("analyse", total=n)
-        self._progress.update(self._task, completed=done)
-
-
 def cmd_map(args: argparse.Namespace) -> int:
     from spmdaq.maps.acquire import MapOptions, run_map
     from spmdaq.maps.grid import parse_grid, parse_origin, parse_size
@@ -136,8 +95,9 @@ def cmd_analyze_map(args: argparse.Namespace) -> int:
     import numpy as np
 
     from spmdaq.maps.analysis import analyze_map
+    from spmdaq.measure.view import CountProgress
 
-    with AnalysisProgress(quiet=getattr(args, "quiet", False)) as progress:
+    with CountProgress("analysing pixels", quiet=getattr(args, "quiet", False)) as progress:
         out = analyze_map(args.record, scheduler=args.scheduler, workers=args.workers,
                           phases=args.phases, progress=progress)
     m = out["maps"]

@@ -48,7 +48,7 @@ from spmdaq.analysis.point import (
 )
 from spmdaq.analysis.prony_fit import coherence_weights
 from spmdaq.analysis.uncertainty import THERMAL_STD_SCATTER, output_sensitivities, propagate
-from spmdaq.contact.adhesion import MAUGIS_PER_TABOR, Z0, pull_off_force
+from spmdaq.contact.adhesion import MAUGIS_PER_TABOR, Z0, jkr_point, jkr_table, pull_off_force
 from spmdaq.contact.geometry import geometry_function, geometry_log_slopes
 
 __all__ = ["adhesive_stiffness_ratios", "analyze_chunk", "pull_off_coefficients"]
@@ -238,33 +238,6 @@ def _work_of_adhesion(pull_off: Sequence[float], tip_radius: float,
     return w, [x if f > 0 else 0.0 for f, x in zip(fs, lam, strict=True)]
 
 
-def _jkr_table(h: float, geom: Callable, table_points: int = 4001) -> tuple:
-    """The tables of `jkr_stiffness_ratio` at the indentation h (m), as it makes them."""
-    h0 = np.geomspace(1e-4 * h, 4.0 * h, int(table_points))
-    fp = np.gradient(geom(h0), h0)
-    a_tab = 0.5 * fp
-    da_tab = np.gradient(a_tab, h0)
-    fp_h = float(np.interp(h, h0, fp))
-    return h0, fp, a_tab, da_tab, fp_h
-
-
-def _jkr_ratio(h: float, w: float, ei: float, table: tuple) -> float:
-    """`jkr_stiffness_ratio(h, work_of_adhesion=w, contact_modulus=ei)[0]` on its table."""
-    h0, fp, a_tab, da_tab, fp_h = table
-    depth = h0 - np.sqrt(2 * np.pi * w * a_tab / ei)
-    if depth[0] >= h or depth[-1] < h:
-        raise ValueError(f"indentation {h * 1e9:.3g} nm is outside the JKR table")
-    k = int(np.nonzero((depth[:-1] < h) & (depth[1:] >= h))[0][-1])
-    x = (h - depth[k]) / (depth[k + 1] - depth[k])
-    ai = a_tab[k] + x * (a_tab[k + 1] - a_tab[k])
-    dai = da_tab[k] + x * (da_tab[k + 1] - da_tab[k])
-    num = ei * 2 * ai - 1.5 * np.sqrt(8 * np.pi * w * ei * ai) * dai
-    den = 1.0 - 0.5 * np.sqrt(2 * np.pi * w / (ei * ai)) * dai
-    if den <= 0 or num <= 0:
-        raise ValueError("the JKR contact is past its stable branch at this indentation")
-    return num / den / (ei * fp_h)
-
-
 def adhesive_stiffness_ratios(cases: Sequence[tuple[float, float, NDArray]], *,
                               tip_radius: float, geometry: Callable,
                               tables: Sequence[tuple] | None = None) -> list:
@@ -272,8 +245,8 @@ def adhesive_stiffness_ratios(cases: Sequence[tuple[float, float, NDArray]], *,
     tip_radius=R, ...)["ratio"]` for each case (h in m, F in N, E* array in Pa) of a batch,
     the same bits: the work-of-adhesion fixed points of all cases and moduli run together,
     their chi(lambda) batched (`pull_off_coefficients`). geometry: the tip's f(h) (m ->
-    m^2); tables: `_jkr_table` per case, if already made. A case for which the single point
-    raises gets the exception in its place in the returned list."""
+    m^2); tables: `spmdaq.contact.adhesion.jkr_table` per case, if already made. A case
+    for which the single point raises gets the exception in its place in the returned list."""
     out = []
     moduli = [np.atleast_1d(np.asarray(e, dtype=float)) for _, _, e in cases]
     w_all, lam_all = _work_of_adhesion(
@@ -298,8 +271,8 @@ def adhesive_stiffness_ratios(cases: Sequence[tuple[float, float, NDArray]], *,
                 if w[i] > 0:
                     if table is None:
                         table = tables[c] if tables is not None else \
-                            _jkr_table(float(h), geometry)
-                    jkr = _jkr_ratio(float(h), float(w[i]), float(ei), table)
+                            jkr_table(float(h), geometry)
+                    jkr = jkr_point(float(h), float(w[i]), float(ei), table)[0]
                     ratio[i] = 1.0 + alpha[i] * (jkr - 1.0)
         except Exception as exc:  # noqa: BLE001 - handed back: the caller's pixel fails
             out.append(exc)
@@ -445,7 +418,7 @@ def _analyze_batch(samples, reference, lay, cal, st, t_grid, out, failed) -> Non
             return
         for i in rows:  # one JKR table per pixel, as many spectra as there are
             if i not in tables:
-                tables[i] = _jkr_table(px[i]["h_mean"], geom)
+                tables[i] = jkr_table(px[i]["h_mean"], geom)
         specs, tb = _adhesive_batch([px[i][key] for i in rows],
                                     [px[i]["h_mean"] for i in rows],
                                     [px[i]["adhesion"] for i in rows], st, radius, geom,

@@ -24,6 +24,7 @@ from rich.progress import (
     SpinnerColumn,
     TextColumn,
     TimeElapsedColumn,
+    TimeRemainingColumn,
 )
 from rich.table import Table
 
@@ -98,6 +99,38 @@ class MeasureView:
 
 
 # ------------------------------------------------------------------------ the result
+
+
+class CountProgress:
+    """`progress(done, n)`: a rich bar of `label` with done/n, ETA and elapsed time, on
+    stderr (or `console`), started at the first call; nothing with `quiet`. A context
+    manager: the bar stops on exit. The map and vendor-map analyses report through it."""
+
+    def __init__(self, label: str, quiet: bool = False, console: Console | None = None):
+        self.label = label
+        self.quiet = quiet
+        self.console = console
+        self._bar: Progress | None = None
+        self._task = None
+
+    def __enter__(self) -> CountProgress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+    def __call__(self, done: int, n: int) -> None:
+        if self.quiet:
+            return
+        if self._bar is None:
+            self._bar = Progress(TextColumn(self.label), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("ETA"), TimeRemainingColumn(),
+                                 TimeElapsedColumn(),
+                                 console=self.console or Console(stderr=True))
+            self._bar.start()
+            self._task = self._bar.add_task(self.label, total=n)
+        self._bar.update(self._task, completed=done)
 
 
 def _num(x: Any) -> float | None:
