@@ -18,7 +18,7 @@ from spmdaq.backends.base import (
     StreamBlock,
     Trigger,
 )
-from spmdaq.driver.client import ProtocolClient, TargetLost
+from spmdaq.driver.client import ProtocolClient
 from spmdaq.protocol import (
     MAX_CHUNK_SAMPLES,
     Arm,
@@ -54,9 +54,10 @@ class ProtocolBackend(Backend):
 
     scheme = ""
 
-    def __init__(self, transport: Transport, *, timeout: float = 5.0):
+    def __init__(self, transport: Transport, *, timeout: float = 5.0,
+                 hello_timeout: float | None = None):
         self.transport = transport
-        self.client = ProtocolClient(transport, timeout=timeout)
+        self.client = ProtocolClient(transport, timeout=timeout, hello_timeout=hello_timeout)
         self.n_ai = 1
 
     def identify(self) -> DeviceInfo:
@@ -176,6 +177,10 @@ class TcpBackend(ProtocolBackend):
         return cls(TcpTransport(parts.hostname, parts.port, token=token))
 
 
+#: s the host waits for the embedded target's first reply (a live child only).
+EMU_STARTUP_TIMEOUT = 600.0
+
+
 class EmuBackend(ProtocolBackend):
     """``emu://``: spawns the embedded emulated target. Query: ``emu://?clock=realtime&seed=3``.
 
@@ -194,7 +199,9 @@ class EmuBackend(ProtocolBackend):
             raise TypeError(f"unknown emu:// options {sorted(options)}")
         transport = EmuTransport(config, clock=clock, seed=seed)
         try:
-            return cls(transport, timeout=30.0)
-        except TargetLost:
-            transport.close()
+            # the child compiles its plant kernels on a fresh install (minutes on a loaded
+            # machine); its death ends the wait at once (the transport reports it)
+            return cls(transport, timeout=30.0, hello_timeout=EMU_STARTUP_TIMEOUT)
+        except BaseException:
+            transport.close()  # no orphaned target, no leaked shared memory
             raise

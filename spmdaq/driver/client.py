@@ -78,7 +78,10 @@ class _Pending:
 class ProtocolClient:
     """Stop-and-wait protocol session over a `Transport`."""
 
-    def __init__(self, transport: Transport, *, timeout: float = 5.0):
+    def __init__(self, transport: Transport, *, timeout: float = 5.0,
+                 hello_timeout: float | None = None):
+        """timeout: s per request; hello_timeout: s for the first reply (default `timeout`;
+        a local target that compiles its plant on first start needs longer)."""
         self.transport = transport
         self.timeout = timeout
         self._seq = 0
@@ -95,7 +98,8 @@ class ProtocolClient:
         self._reader.start()
         # every version this codec speaks; the target picks the highest both speak (3)
         self.version = check_version(
-            self.request(Hello(MIN_PROTOCOL_VERSION, PROTOCOL_VERSION)).version)
+            self.request(Hello(MIN_PROTOCOL_VERSION, PROTOCOL_VERSION),
+                         timeout=hello_timeout).version)
 
     # ---------------------------------------------------------------- reader thread
 
