@@ -236,3 +236,37 @@ def test_z_sensor_reads_the_piezo_displacement(config):
     lsb = 20 / 2**16
     tolerance = 5 * config["noise.z_sensor_rms"] + gain * lsb
     assert np.max(np.abs(r.z_sensor * gain - r.z_piezo)) < tolerance
+
+
+def test_borrowed_views_alias_their_arrays_and_are_not_counted() -> None:
+    """plant.borrow: a compiled borrowed view writes into its array (same data, shape and
+    strides, also for a strided 2-D view) and adds no reference to it; interpreted, it is the
+    array itself."""
+    import sys
+
+    from numba import njit
+
+    from firmware_sim.plant.borrow import borrowed
+
+    @njit
+    def fill(a, b):
+        v, w = borrowed(a), borrowed(b)
+        for i in range(v.shape[0]):
+            v[i] = 2.0 * i
+        for i in range(w.shape[0]):
+            for j in range(w.shape[1]):
+                w[i, j] = 10.0 * i + j
+        return v.shape[0] + w.shape[0] * w.shape[1], w.strides[0]
+
+    a = np.zeros(5)
+    base = np.zeros((4, 6))
+    b = base[::2, 1::2]  # not contiguous: the strides must carry over
+    refs = sys.getrefcount(a), sys.getrefcount(base)
+    count, stride = fill(a, b)
+    assert count == 5 + 2 * 3 and stride == b.strides[0]
+    np.testing.assert_array_equal(a, [0.0, 2.0, 4.0, 6.0, 8.0])
+    expected = np.zeros((4, 6))
+    expected[::2, 1::2] = [[0.0, 1.0, 2.0], [10.0, 11.0, 12.0]]
+    np.testing.assert_array_equal(base, expected)
+    assert (sys.getrefcount(a), sys.getrefcount(base)) == refs
+    assert borrowed(a) is a

@@ -355,7 +355,7 @@ def mdr_step(s, kk, geo, cum, mat, vmat, vinv, e_eff, el, glob, scratch):
     return force, (h if nc > 0 else 0.0), nc
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def mdr_idle(mat, glob):
     """A step without contact that cannot touch (the surface below the tip): the released
     elements' clock advances, the cached first free element decays (as `mdr_step` would)."""

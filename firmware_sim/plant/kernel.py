@@ -43,6 +43,7 @@ import numpy as np
 from numba import njit
 
 from firmware_sim.plant import params as P
+from firmware_sim.plant.borrow import borrowed
 from firmware_sim.plant.contact_mdr import _theta, mdr_idle, mdr_step
 
 # Indices into the scalar state vector.
@@ -321,7 +322,7 @@ def _contact_none(prony_a, prony_b, prony_c, prony_x, state):
     state[S_CONTACT] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _contact_mdr(s_eff, s_eff0, kk, adhesion, geo, cum, mat, vmat, vinv, e_eff, el, glob,
                  scratch, state):
     """One (sub-)step of the unilateral viscoelastic contact (contact_mdr, any tip shape) with
@@ -758,6 +759,7 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
                beam, beam_phi, beam_chol, mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
                ex_tab, ex_kc, ex_pz, ex_out, ex_zf,
                state, hyst_y, mode_x, prony_x, delay, filt_x, beam_x, mdr_el, mdr_glob,
+               mdr_scratch,
                stage_velocity, stage_target, stop_deflection, abort_code,
                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
     """Advance the plant over len(ao) samples.
@@ -767,7 +769,8 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
     the oscillator's S sub-steps); sc: scalar parameters (see params.P_*) followed by the
     piezo's sub-step table (params.piezo_substeps); sub_a/b/c: Prony coefficients per sub-step;
     filt_*: the AI anti-alias filter (params.anti_alias_filter); state, hyst_y, mode_x,
-    prony_x, delay, filt_x (2 channels x filter order): plant state, updated in place. The
+    prony_x, delay, filt_x (2 channels x filter order), beam_x, mdr_el, mdr_glob: plant state,
+    updated in place; mdr_scratch: the MDR step's work space (3 n + 1, n its terms). The
     coarse stage moves at stage_velocity (m/sample, signed) until it reaches stage_target (m),
     or, while moving up, until the measured deflection reaches stop_deflection (m); the sample
     index of that stop goes to flags. A deflection AI code with |code| > abort_code ends the
@@ -794,7 +797,6 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
     tip_b, tip_cot = sc[P.P_TIP_B], sc[P.P_TIP_COT]
     mdr = sc[P.P_MDR] != 0.0
     mdr_eeff = sc[P.P_MDR_EEFF]
-    mdr_scratch = np.zeros(3 * mdr_mat.shape[1] + 1)
     exact_on = sc[P.P_EXACT] != 0.0
     ex_work = np.zeros((4, max(ex_tab.shape[1], ex_pz.shape[1])))
     pend = np.zeros(2 * mode_weight.shape[0])  # piezo mode states at the sample instant
@@ -1286,6 +1288,7 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                beam, beam_phi, beam_chol, mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
                ex_tab, ex_kc, ex_pz, ex_out, ex_zf,
                state, hyst_y, mode_x, prony_x, delay, filt_x, beam_x, mdr_el, mdr_glob,
+               mdr_scratch,
                stage_velocity, stage_target, stop_deflection, abort_code,
                out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags):
     """Advance the plant over len(ao) samples (arguments: `_step_general`). The idealised
@@ -1299,12 +1302,16 @@ def step_block(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
                            state, hyst_y, mode_x, prony_x, delay,
                            stage_velocity, stage_target, stop_deflection, abort_code,
                            out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags)
-    return _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weight,
-                         cant_phi, cant_chol, prony_a, prony_b, prony_c, prony_j,
-                         sub_a, sub_b, sub_c, filt_phi, filt_g1, filt_g2, filt_c, filt_xss,
-                         beam, beam_phi, beam_chol, mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
-                         ex_tab, ex_kc, ex_pz, ex_out, ex_zf,
-                         state, hyst_y, mode_x, prony_x, delay, filt_x, beam_x, mdr_el,
-                         mdr_glob,
-                         stage_velocity, stage_target, stop_deflection, abort_code,
-                         out_ai, out_zs, out_z, out_force, out_indent, out_defl, flags)
+    # every array as a borrowed view (plant.borrow: no reference counting in the sub-step
+    # loop, half the cost of a contact sub-step); the caller holds the arrays for the call
+    b = borrowed
+    _step_general(b(ao), b(noise), b(sc), b(hyst_r), b(hyst_w), b(mode_phi), b(mode_gamma),
+                  b(mode_weight), b(cant_phi), b(cant_chol), b(prony_a), b(prony_b), b(prony_c),
+                  b(prony_j), b(sub_a), b(sub_b), b(sub_c), b(filt_phi), b(filt_g1), b(filt_g2),
+                  b(filt_c), b(filt_xss), b(beam), b(beam_phi), b(beam_chol), b(mdr_g),
+                  b(mdr_gcum), b(mdr_mat), b(mdr_v), b(mdr_vinv), b(ex_tab), b(ex_kc), b(ex_pz),
+                  b(ex_out), b(ex_zf), b(state), b(hyst_y), b(mode_x), b(prony_x), b(delay),
+                  b(filt_x), b(beam_x), b(mdr_el), b(mdr_glob), b(mdr_scratch), stage_velocity,
+                  stage_target, stop_deflection, abort_code, b(out_ai), b(out_zs), b(out_z),
+                  b(out_force), b(out_indent), b(out_defl), b(flags))
+    return flags

@@ -69,6 +69,7 @@ class Plant:
         self.mdr_el[:, 0] = -1.0
         self.mdr_glob = np.zeros(glob_size(n))
         self.mdr_glob[[3 + 2 * n, 4 + 3 * n]] = -1.0  # no boundary element cached
+        self.mdr_scratch = np.zeros(3 * n + 1)  # the kernel's MDR work space (zeroed per run)
 
     def _site_params(self, site: str) -> PlantParams:
         """Coefficients of material table `site` (any [samples.<name>] table)."""
@@ -145,6 +146,7 @@ class Plant:
         out = PlantOutput(np.empty(n, np.int16), np.empty(n, np.int16), np.empty(n),
                           np.empty(n), np.empty(n), np.empty(n), 0, 0, -1, 0)
         flags = np.zeros(K.N_FLAGS, np.int64)
+        self.mdr_scratch[:] = 0.0
         flags[K.F_STAGE_STOP] = -1
         K.step_block(ao, noise, p.scalars, p.hyst_r, p.hyst_w, p.mode_phi, p.mode_gamma,
                      p.mode_weight, p.cant_phi, p.cant_chol, p.prony_a, p.prony_b, p.prony_c,
@@ -154,7 +156,7 @@ class Plant:
                      p.mdr_vinv, p.ex_tab, p.ex_kc, p.ex_pz, p.ex_out,
                      p.ex_zf,
                      self.state, self.hyst_y, self.mode_x, self.prony_x, self.delay, self.filt_x,
-                     self.beam_x, self.mdr_el, self.mdr_glob,
+                     self.beam_x, self.mdr_el, self.mdr_glob, self.mdr_scratch,
                      stage_velocity / self.sample_rate, stage_target, stop_deflection,
                      min(abort_volts / p.scalars[3], 1e9),
                      out.ai_codes, out.zsensor_codes, out.z_piezo, out.force, out.indentation,
