@@ -269,6 +269,33 @@ def test_contact_point_recovers_synthetic_hertz_with_tilted_baseline():
     assert again.contact_z == pytest.approx(fit.contact_z, abs=1e-15)
 
 
+@pytest.mark.parametrize("corrected", [False, True])
+@pytest.mark.parametrize("step", [False, True])
+def test_batched_onset_profile_equals_the_per_point_least_squares(corrected, step):
+    """The grid profile of the contact search (`_onset_rss_grid`, normal equations over all
+    contact positions at once) against numpy's lstsq per position (`_onset_rss`), on a
+    snapping Hertz onset with noise: RSS to 1e-9 relative, the same grid minimum."""
+    from spmdaq.calibration.contact_point import _onset_lsq, _onset_rss_grid
+
+    rng = np.random.default_rng(5)
+    z = np.linspace(-60e-9, 40e-9, 3000)
+    x = np.clip(z, 0.0, None)
+    grid = np.linspace(-30e-9, 30e-9, 150)
+    stepped = 0
+    # a steep (metres of deflection per m^1.5 ~ 3e4) and a shallow onset: with the shallow one
+    # numpy's lstsq drops the onset column as numerically rank-deficient at some positions
+    for scale in (3e4, 3e-4):
+        d = scale * x**1.5 - 0.4e-9 * (z > 0) + 0.05e-9 * rng.standard_normal(z.size)
+        for n in (1.0, 1.5, 2.2):
+            batch = _onset_rss_grid(z, d, grid, n, corrected, step)
+            fits = [_onset_lsq(z, d, g, n, corrected, step) for g in grid]
+            single = np.array([f[0] for f in fits])
+            stepped += sum(f[2] > 0 for f in fits)
+            np.testing.assert_allclose(batch, single, rtol=1e-9, atol=0.0)
+            assert int(np.argmin(batch)) == int(np.argmin(single))
+    assert (stepped > 0) == step  # the stepped fit is taken where it is asked for
+
+
 def test_contact_point_rejects_bad_input():
     z = np.linspace(0, 1e-7, 1000)
     noise = np.random.default_rng(2).normal(scale=1e-10, size=z.size)

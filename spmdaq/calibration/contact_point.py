@@ -96,6 +96,52 @@ def _onset_rss(z: np.ndarray, d: np.ndarray, zc: float, n: float,
     return r, a
 
 
+GRID_CHUNK = 64  # contact positions per batch of `_onset_rss_grid` (memory: chunk x points)
+
+
+def _onset_rss_grid(z: np.ndarray, d: np.ndarray, zcs: np.ndarray, n: float,
+                    corrected: bool, step: bool = False) -> np.ndarray:
+    """`_onset_rss`'s RSS at every contact z of zcs (m) at once: the same model and the same
+    choice between the stepped and the plain fit, the 2-column least squares by its normal
+    equations; equal to the per-point RSS to rounding (used for the grid profiles, whose
+    minimum the per-point function then refines)."""
+    zcs = np.asarray(zcs, dtype=np.float64)
+    out = np.empty(zcs.size)
+    base = z - d if corrected else z
+    for i0 in range(0, zcs.size, GRID_CHUNK):
+        x = base[None, :] - zcs[i0:i0 + GRID_CHUNK, None]
+        inside = x > 0
+        g = np.where(inside, np.abs(x) ** n, 0.0)
+        gg = np.einsum("ij,ij->i", g, g)
+        gd = g @ d
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.where(gg > 0, gd / gg, 0.0)
+        r = d[None, :] - a[:, None] * g
+        rss = np.einsum("ij,ij->i", r, r)
+        if step:
+            s = inside.astype(np.float64)
+            ss, gs, sd = s.sum(axis=1), np.einsum("ij,ij->i", g, s), s @ d
+            # lstsq of the columns (g, -s) as numpy's (rcond=None): singular values below
+            # eps max(M, 2) of the largest are dropped. The Gram matrix [gg, -gs; -gs, ss]
+            # gives them; where one is dropped, lstsq's minimum-norm solution is along the
+            # leading eigenvector (-gs, lam1 - gg), whose components have opposite signs
+            # (gs >= 0, lam1 >= gg): never a > 0 and c > 0, so the plain fit, as here.
+            det = gg * ss - gs * gs
+            half = 0.5 * (gg + ss)
+            lam1 = half + np.sqrt(np.maximum(half * half - det, 0.0))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lam2 = np.where(lam1 > 0, det / lam1, 0.0)
+                full = lam2 > (np.finfo(float).eps * max(x.shape[1], 2)) ** 2 * lam1
+                a2 = (gd * ss - gs * sd) / det
+                c2 = (gs * gd - gg * sd) / det
+            ok = full & (a2 > 0) & (c2 > 0)
+            if np.any(ok):
+                r2 = d[None, :] - a2[:, None] * g + c2[:, None] * s
+                rss = np.where(ok, np.einsum("ij,ij->i", r2, r2), rss)
+        out[i0:i0 + GRID_CHUNK] = rss
+    return out
+
+
 def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: bool,
                zc_lo: float, zc_hi: float,
                snap_step: bool = False) -> tuple[float, float, float, float]:
@@ -104,7 +150,7 @@ def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: 
     grid = np.linspace(zc_lo, zc_hi, PROFILE_GRID)
     step = grid[1] - grid[0]
     if exponent is not None:
-        rss = np.array([_onset_rss(z, d, g, exponent, corrected, snap_step)[0] for g in grid])
+        rss = _onset_rss_grid(z, d, grid, exponent, corrected, snap_step)
         i = int(np.argmin(rss))
         lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, PROFILE_GRID - 1)]
         opt = scipy.optimize.minimize_scalar(
@@ -116,10 +162,10 @@ def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: 
     coarse = grid[::8]
     best = (np.inf, 0.0, 0.0)
     for n in np.arange(POWER_EXPONENT_BOUNDS[0], POWER_EXPONENT_BOUNDS[1] + 1e-9, 0.1):
-        for g in coarse:
-            r = _onset_rss(z, d, g, n, corrected, snap_step)[0]
-            if r < best[0]:
-                best = (r, g, n)
+        rss = _onset_rss_grid(z, d, coarse, n, corrected, snap_step)
+        i = int(np.argmin(rss))
+        if rss[i] < best[0]:
+            best = (float(rss[i]), float(coarse[i]), n)
     span = zc_hi - zc_lo
 
     def cost(p: np.ndarray) -> float:
