@@ -2,8 +2,8 @@
 
 numba counts references on every array a compiled function hands to another one (the
 kernel's helpers, even when inlined), an atomic increment and decrement per array per call.
-In the plant's sub-step loop that was most of the cost of a contact step (about 270 of
-320 ns per unilateral-contact step on the 2-core bench machine, 50 ns without). A borrowed
+In the plant's sub-step loop that was most of the cost of a contact step (about 225 of
+275 ns per unilateral-contact step on the 2-core bench machine, 51 ns without). A borrowed
 view has the same data, shape and strides and no owner, so numba does not count it.
 
 Only for arrays whose owner outlives every use of the view: the kernel's arguments, which
