@@ -419,3 +419,28 @@ def test_sphero_cone_contact_radius_solves_briscoe_depth_everywhere(alpha, radiu
              - a / radius * (np.sqrt(a * a - b * b) - a))
     assert np.max(np.abs(depth / h - 1)) < 1e-11
     assert np.all(np.diff(a) > 0)
+
+
+@pytest.mark.parametrize("alpha, radius, top", [(85.0, 10e-9, 5e-6), (60.0, 67e-9, 5e-6),
+                                                (5.0, 100e-9, 4e-7), (35.0, 57e-9, 4e-7)])
+def test_sphero_cone_contact_radius_is_exact_to_rounding_on_blunt_and_sharp_tips(
+        alpha, radius, top):
+    """The contact radius against Briscoe's h(a) evaluated in extended precision (long
+    double, a - sqrt(a^2 - b^2) written as b^2 / (a + sqrt(a^2 - b^2))): the error of a,
+    residual / (a dh/da), is at rounding (< 5e-15) also for a blunt 85 degree cone, where h(a)
+    in double precision cancels, and for a 5 degree one (the previous solver, which stopped
+    at a 1e-14 step and cancelled: 1e-14, and 3e-12 at 85 degrees)."""
+    from spmdaq.contact.geometry import sphero_cone_contact_radius
+
+    ld = np.longdouble
+    h = np.linspace(0.0, top, 4001)
+    a = sphero_cone_contact_radius(h, tip_radius=radius, tip_half_angle_deg=alpha)
+    al = np.deg2rad(ld(alpha))
+    b, cot, r = ld(radius) * np.cos(al), 1 / np.tan(al), ld(radius)
+    deep = h > float(b * b / r) * (1 + 1e-9)
+    x, a_l = h[deep].astype(ld), a[deep].astype(ld)
+    s = np.sqrt(a_l * a_l - b * b)
+    depth = a_l * cot * np.arctan2(s, b) + a_l * b * b / ((a_l + s) * r)
+    dh_da = (s * cot * np.arctan2(s, b) + b * cot) / s - (b * b / (a_l + s)) ** 2 / (s * r)
+    assert deep.sum() > 1000
+    assert float(np.max(np.abs((depth - x) / (dh_da * a_l)))) < 5e-15

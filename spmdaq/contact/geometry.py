@@ -100,20 +100,22 @@ def sphero_cone_transition_depth(*, tip_radius: float, tip_half_angle_deg: float
     return float(tip_radius) * np.cos(np.deg2rad(float(tip_half_angle_deg))) ** 2
 
 
-def _sc_depth(a: NDArray, r: float, b: float, cot: float) -> NDArray:
-    """h(a) of the sphero-cone (Briscoe's Eq. 4), a >= b."""
-    root = np.sqrt(np.clip(a * a - b * b, 0.0, None))
-    return a * cot * (0.5 * np.pi - np.arcsin(np.clip(b / a, 0.0, 1.0))) - a / r * (root - a)
-
-
 def sphero_cone_contact_radius(h: ArrayLike, *, tip_radius: float,
                                tip_half_angle_deg: float) -> NDArray:
     """Contact radius a (m) of the sphero-cone at indentation h (m): sqrt(R h) on the cap,
-    beyond the transition the root of Briscoe's h(a) (monotone in a) by safeguarded Newton
-    iteration (bisection where a step leaves the bracket; vectorised, each depth stops once
-    its step is below 1e-14 a and its residual below 1e-12 h), with
-    dh/da = cot(alpha) (pi/2 - asin(b/a)) + 2 (a - sqrt(a^2 - b^2)) / R
-            + b (cot(alpha) - b/R) / sqrt(a^2 - b^2)."""
+    beyond the transition the root of Briscoe's h(a) (Eq. 4). The root is sought in
+    s = sqrt(a^2 - b^2), b = R cos(alpha), where h is smooth and convex (in a its slope is
+    infinite at the transition):
+
+        h(s) = a cot(alpha) atan2(s, b) + a b^2 / ((a + s) R),   a = sqrt(b^2 + s^2)
+        dh/ds = (s cot(alpha) atan2(s, b) + b cot(alpha)) / a - (b^2 / (a + s))^2 / (a R)
+
+    (a - s written as b^2 / (a + s), without cancellation). Newton's iteration starts from
+    the smaller of two upper bounds of s (the tangent at the transition, slope
+    cot(alpha) - cos(alpha), and the cone's asymptote h = (pi/2) a cot(alpha) - b cot(alpha)
+    + b^2 / (2 R)), so it descends monotonically; bisection where a step would leave the
+    bracket; vectorised, each depth stops once its step is below 1e-14 a and its residual
+    below 1e-12 h (a's error is then ~1e-16 relative)."""
     r = float(tip_radius)
     alpha = np.deg2rad(float(tip_half_angle_deg))
     b = r * np.cos(alpha)
@@ -127,34 +129,31 @@ def sphero_cone_contact_radius(h: ArrayLike, *, tip_radius: float,
     if not np.any(deep):
         return cap.reshape(shape)
     x = hh[deep]
-    lo = np.full_like(x, b)  # h(b) = h_b < x
-    hi = np.maximum(np.sqrt(r * x), b) * 2.0
-    for _ in range(200):  # expand until h(hi) >= x (h(a) is increasing)
-        short = _sc_depth(hi, r, b, cot) < x
-        if not np.any(short):
-            break
-        hi = np.where(short, 2.0 * hi, hi)
-    a = 0.5 * (lo + hi)
+    s_tangent = (x - hb) / (cot - b / r)
+    a_cone = (x + b * cot - 0.5 * b * b / r) / (0.5 * np.pi * cot)
+    s = np.minimum(s_tangent, np.sqrt(np.clip(a_cone * a_cone - b * b, 0.0, None)))
+    s = np.where(s > 0, s, s_tangent)
+    lo, hi = np.zeros_like(x), s_tangent.copy()
     act = np.arange(x.size)  # the depths still iterating: each stops once converged
     for _ in range(200):
-        aa, xx, la, ha = a[act], x[act], lo[act], hi[act]
-        g = _sc_depth(aa, r, b, cot) - xx
-        la = np.where(g < 0, aa, la)
-        ha = np.where(g > 0, aa, ha)
-        root = np.sqrt(np.clip(aa * aa - b * b, 0.0, None))
+        ss, xx, ls, hs = s[act], x[act], lo[act], hi[act]
+        a = np.sqrt(b * b + ss * ss)
+        theta = np.arctan2(ss, b)
+        gap = b * b / (a + ss)
+        g = a * cot * theta + a * gap / r - xx
+        ls = np.where(g < 0, ss, ls)
+        hs = np.where(g > 0, ss, hs)
         with np.errstate(divide="ignore", invalid="ignore"):
-            dg = (cot * (0.5 * np.pi - np.arcsin(np.clip(b / aa, 0, 1))) + 2 * (aa - root) / r
-                  + b * (cot - b / r) / root)
-            nxt = aa - g / dg
-        bad = ~np.isfinite(nxt) | (nxt <= la) | (nxt >= ha)
-        nxt = np.where(bad, 0.5 * (la + ha), nxt)
-        done = (np.abs(nxt - aa) <= 1e-14 * aa) & (np.abs(g) <= 1e-12 * xx)
-        a[act], lo[act], hi[act] = nxt, la, ha
+            nxt = ss - g / ((ss * cot * theta + b * cot) / a - gap * gap / (a * r))
+        bad = ~np.isfinite(nxt) | (nxt < ls) | (nxt > hs)
+        nxt = np.where(bad, 0.5 * (ls + hs), nxt)
+        done = (np.abs(nxt - ss) <= 1e-14 * a) & (np.abs(g) <= 1e-12 * xx)
+        s[act], lo[act], hi[act] = nxt, ls, hs
         act = act[~done]
         if act.size == 0:
             break
     out = cap.copy()
-    out[deep] = a
+    out[deep] = np.sqrt(b * b + s * s)
     return out.reshape(shape)
 
 
@@ -240,21 +239,26 @@ def geometry_log_slopes(shape: str, h: float, *, tip_radius: float = 0.0,
     spec = tip_shape(shape)
     base = {"tip_radius": float(tip_radius), "tip_half_angle_deg": float(tip_half_angle_deg)}
     e = float(rel_step)
+    up, dn = 1 + e, 1 - e
 
-    def fp(hh: float, **kw: float) -> float:  # f'(h) by a central difference
+    def law(hh: NDArray, **kw: float) -> NDArray:  # f at the depths hh, one call per law
         p = {**base, **kw}
-        q = {k: p[k] for k in spec.params}
-        return float((spec.f(hh * (1 + e), **q) - spec.f(hh * (1 - e), **q))[()]) / (2 * e * hh)
+        return np.asarray(spec.f(hh, **{k: p[k] for k in spec.params}), dtype=float)
 
-    q0 = {k: base[k] for k in spec.params}
-    f0 = float(spec.f(h, **q0)[()])
-    f_hi, f_lo = float(spec.f(h * (1 + e), **q0)[()]), float(spec.f(h * (1 - e), **q0)[()])
+    def fp(f_up: NDArray, f_dn: NDArray, hh: NDArray) -> NDArray:  # central difference of f
+        return (f_up - f_dn) / (2 * e * hh)
+
+    h = float(h)
+    # the base law at h, h(1 +- e) and h(1 +- e)(1 +- e) (f'(h(1 +- e)) for "h2"), at once
+    hs = np.array([h, h * up, h * dn, h * up * up, h * up * dn, h * dn * up, h * dn * dn])
+    f0, f_hi, f_lo, f_uu, f_ud, f_du, f_dd = law(hs)
     out = {"h": (np.log(f_hi) - np.log(f_lo)) / (2 * e) if f0 > 0 else float("nan"),
-           "h2": (np.log(fp(h * (1 + e))) - np.log(fp(h * (1 - e)))) / (2 * e)}
+           "h2": (np.log(fp(f_uu, f_ud, h * up)) - np.log(fp(f_du, f_dd, h * dn))) / (2 * e)}
+    pair = np.array([h * up, h * dn])
     for p in ("tip_radius", "tip_half_angle_deg"):
         if p in spec.params:
-            out[p] = (np.log(fp(h, **{p: base[p] * (1 + e)}))
-                      - np.log(fp(h, **{p: base[p] * (1 - e)}))) / (2 * e)
+            hi_p, lo_p = law(pair, **{p: base[p] * up}), law(pair, **{p: base[p] * dn})
+            out[p] = (np.log(fp(hi_p[0], hi_p[1], h)) - np.log(fp(lo_p[0], lo_p[1], h))) / (2 * e)
         else:
             out[p] = 0.0
     return {k: float(v) for k, v in out.items()}
