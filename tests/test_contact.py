@@ -54,6 +54,28 @@ def test_kww_realisation_within_0p1_percent(tau, beta):
     assert np.abs(err).max() < 1e-3
 
 
+def test_kww_table_holds_the_nnls_realisations(monkeypatch):
+    """The shipped table (spmdaq/contact/kww_realisations.npz, tools/kww_table.py) covers the
+    KWW fit's beta grid and holds what the NNLS gives (seeded sample of its betas, to 1e-12);
+    a grid beta is served from it without a solve, an off-grid one is solved. (The
+    realisations' accuracy against exp(-u^beta) itself: test_kww_realisation_within_0p1_percent.)"""
+    from spmdaq.contact import materials as M
+
+    table = M._kww_table()
+    assert sorted(table) == list(range(M.KWW_TABLE_STEP, 1_000_001, M.KWW_TABLE_STEP))
+    for key in np.random.default_rng(25).choice(sorted(table), 5, replace=False):
+        np.testing.assert_allclose(table[int(key)], M._kww_nnls(int(key)), rtol=0, atol=1e-12)
+    M._kww_weights.cache_clear()
+    solved = []
+    real = M._kww_nnls
+    monkeypatch.setattr(M, "_kww_nnls", lambda key: solved.append(key) or real(key))
+    s, w = M.kww_realisation(0.4)
+    assert solved == [] and w.sum() == pytest.approx(1.0, abs=1e-6) and np.all(w > 0)
+    M.kww_realisation(0.4567)
+    assert solved == [456700]
+    M._kww_weights.cache_clear()
+
+
 def test_kww_complex_compliance_against_fourier_integral():
     # J*(w) = J(0) + integral_0^inf J'(t) exp(-j w t) dt, by adaptive quadrature (QAWO/QAWF)
     jg, je, tau, beta = 1.62e-6, 9.11e-6, 5e-3, 0.5

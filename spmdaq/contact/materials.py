@@ -11,8 +11,10 @@ Conventions (SI: 1/Pa, s, rad/s; numpy's exp(-j w t) Fourier convention):
   Jg the glassy (t = 0) and Je the equilibrium compliance. exp(-u^beta) is completely
   monotone for beta <= 1, so it is a positive mixture of exponentials; `kww_realisation`
   computes that mixture by non-negative least squares on a log grid of retardation times
-  (8 per decade over 1e-9 .. 1e3 tau; max error on exp(-u^beta) below ~1e-6), and J*(w)
-  is the realisation's exact transform.
+  (8 per decade over 1e-9 .. 1e3 tau), and J*(w) is the realisation's exact transform. Its
+  max error on exp(-u^beta), u in [1e-8, 10^2.5] (measured on the table's betas): < 2e-8
+  for 0.2 <= beta <= 0.5, ~1e-4 for 0.5 < beta <= 1, and 0.5 % at beta = 0.1, 3 % at 0.05
+  (the grid's twelve decades cannot hold the slowest tails).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import scipy.optimize
@@ -34,19 +37,55 @@ KWW_TAU_DECADES = (-9.0, 3.0)  # retardation times of the realisation, in units 
 KWW_PER_DECADE = 8
 
 
-@functools.lru_cache(maxsize=4096)
-def _kww_weights(beta_key: int) -> tuple[NDArray, NDArray]:
-    beta = beta_key / 1e6
+#: Realisations precomputed on the KWW fit's beta grid (`spmdaq.analysis.models`
+#: interpolates between betas KWW_TABLE_STEP apart), made by `python tools/kww_table.py`
+#: with `_kww_nnls` below: a fresh process loads them instead of running ~50 NNLS solves of
+#: ~5 ms each per KWW fit. Used only if its s and u grids are this module's.
+KWW_TABLE = Path(__file__).with_name("kww_realisations.npz")
+KWW_TABLE_STEP = 2000  # beta keys (beta * 1e6) of the table: 0.002, 0.004, .., 1.0
+
+
+def _kww_grids() -> tuple[NDArray, NDArray]:
+    """(s, u): the realisation's retardation times (units of tau) and fitted u grid."""
     lo, hi = KWW_TAU_DECADES
     s = 10.0 ** np.arange(lo, hi + 1e-9, 1.0 / KWW_PER_DECADE)
     u = np.geomspace(10.0 ** (lo + 1), 10.0 ** (hi - 0.5), 600)
+    return s, u
+
+
+def _kww_nnls(beta_key: int) -> NDArray:
+    """The realisation's weights on every s of `_kww_grids` (0 where unused): NNLS of
+    exp(-u^beta) on the exponentials exp(-u / s), their sum held to 1 by a weighted row."""
+    beta = beta_key / 1e6
+    s, u = _kww_grids()
     a = np.exp(-u[:, None] / s[None, :])
     b = np.exp(-(u**beta))
     a = np.vstack([a, 1e2 * np.ones(s.size)])  # sum of weights = 1: J(0) = Jg exactly
     b = np.append(b, 1e2)
     w, _ = scipy.optimize.nnls(a, b, maxiter=10000)
+    return w
+
+
+@functools.lru_cache(maxsize=1)
+def _kww_table() -> dict[int, NDArray]:
+    """{beta key: weights} of KWW_TABLE ({} if it is missing or made on other grids)."""
+    try:
+        with np.load(KWW_TABLE) as z:
+            s, u = _kww_grids()
+            if not (np.array_equal(z["s"], s) and np.array_equal(z["u"], u)):
+                return {}
+            return dict(zip(z["beta_keys"].tolist(), z["weights"], strict=True))
+    except (OSError, KeyError, ValueError):
+        return {}
+
+
+@functools.lru_cache(maxsize=4096)
+def _kww_weights(beta_key: int) -> tuple[NDArray, NDArray]:
+    w = _kww_table().get(beta_key) if beta_key % KWW_TABLE_STEP == 0 else None
+    if w is None:
+        w = _kww_nnls(beta_key)
     keep = w > 0
-    s, w = s[keep], w[keep]
+    s, w = _kww_grids()[0][keep], np.array(w[keep])
     s.setflags(write=False)
     w.setflags(write=False)
     return s, w
