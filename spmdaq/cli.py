@@ -599,9 +599,18 @@ def _seconds(text: str) -> float:
     return value
 
 
+#: The BLAS thread pools of the command's process (and of the emulator and workers it
+#: starts), where the user has not set them: the analysis' linear algebra is small (at most
+#: ~700 x 100: fits, least squares, SVDs), where OpenBLAS' threads only add hand-offs and
+#: spin on the other core. Effective only before numpy is first imported, as in a command.
+BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one verb. Anything a verb does not handle itself ends as one line on stderr,
     `spmdaq VERB: WHAT`, and a non-zero exit status (2 config/usage, 1 other, 130 ^C)."""
+    for name, value in BLAS_THREADS.items():
+        os.environ.setdefault(name, value)
     args = build_parser().parse_args(argv)
     verb = f"spmdaq {getattr(args, 'command', '') or ''}".strip()
     args.quiet = bool(getattr(args, "quiet", False))
