@@ -343,8 +343,13 @@ def wire_of(target: RawTarget, spec: tuple, rng: random.Random) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def served():
-    with emulate("--tcp", "127.0.0.1:0", "--clock", "freerun") as (url, proc):
+def served(tmp_path_factory):
+    # the fuzzing checks the protocol, not the plant: a point-mass lever makes the plant the
+    # target builds at every RESET (one per example) ~2x cheaper than the default beam lever
+    cfg = tmp_path_factory.mktemp("fuzz") / "point_mass.toml"
+    cfg.write_text('[cantilever]\nmodel = "point_mass"\n')
+    with emulate("--tcp", "127.0.0.1:0", "--clock", "freerun", "--config", str(cfg)) as (url,
+                                                                                       proc):
         yield url, proc
 
 
