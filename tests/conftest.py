@@ -78,6 +78,27 @@ def emulated():
     return emulate
 
 
+#: A short `spmdaq measure` run (0.5 s copies, 1 s thermal) on the embedded emulator.
+SHORT = "[excitation]\nduration = 0.5\n[calibration]\nthermal_duration = 1.0\n"
+
+
+@pytest.fixture(scope="session")
+def two_measures(tmp_path_factory):
+    """Two `spmdaq measure` of SHORT started together in one directory (the default --out):
+    (root, [(pid, returncode, stdout, stderr)]). The winner's root/run.h5 is the suite's one
+    complete SHORT record: read-only for its users (copy it to change or resume it)."""
+    root = tmp_path_factory.mktemp("together")
+    (root / "short.toml").write_text(SHORT)
+    args = [sys.executable, "-m", "spmdaq", "measure", "--config", "short.toml"]
+    procs = [subprocess.Popen(args, cwd=root, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=600)
+        results.append((p.pid, p.returncode, out, err))
+    return root, results
+
+
 
 #: Test files whose tests run whole measurements (minutes each on 2 cores): collected first,
 #: so that the two pytest-xdist workers do not finish the suite on one of them alone.
@@ -86,8 +107,14 @@ SLOW_FILES = ("test_measure.py", "test_resume.py", "test_nidaqmx_measure.py", "t
               "test_calibration.py", "test_cli_errors.py", "test_console.py")
 
 
+#: Session-scoped records of this file shared by tests of several files: the tests that use
+#: one run in one xdist group (named after the fixture), so one worker makes it once.
+SHARED = ("two_measures",)
+
+
 def pytest_collection_modifyitems(config, items):
-    """Parallel runs (pytest-xdist, `--dist loadgroup`): a test that uses a module-scoped
+    """Parallel runs (pytest-xdist, `--dist loadgroup`): a test that uses a shared session
+    record (SHARED) runs in that record's group; otherwise a test that uses a module-scoped
     fixture of its file runs on the worker that has that fixture (one xdist group per such
     file, so an expensive record is made once); the slow files go first. Tests keep their
     order within a file."""
@@ -95,7 +122,10 @@ def pytest_collection_modifyitems(config, items):
         defs = getattr(item, "_fixtureinfo", None)
         if defs is None:
             continue
-        if any(fd.scope == "module" and fd.baseid.split("::")[0] == item.nodeid.split("::")[0]
+        shared = [name for name in SHARED if name in defs.names_closure]
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(shared[0]))
+        elif any(fd.scope == "module" and fd.baseid.split("::")[0] == item.nodeid.split("::")[0]
                for fds in defs.name2fixturedefs.values() for fd in fds):
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
     rank = {name: i for i, name in enumerate(SLOW_FILES)}

@@ -16,13 +16,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import SHORT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from spmdaq.cli import main
 from spmdaq.record import RunRecord, open_record
 
-SHORT = "[excitation]\nduration = 0.5\n[calibration]\nthermal_duration = 1.0\n"
 DEAD = "tcp://127.0.0.1:1"  # nothing listens on port 1
 
 
@@ -223,19 +223,8 @@ def test_permission_errors_are_one_line(tmp_path, world):
 # ------------------------------------------------------------------------ concurrency
 
 
-@pytest.fixture(scope="module")
-def two_measures(tmp_path_factory):
-    """Two `spmdaq measure` started together in one directory (the default --out)."""
-    root = tmp_path_factory.mktemp("together")
-    (root / "short.toml").write_text(SHORT)
-    args = [sys.executable, "-m", "spmdaq", "measure", "--config", "short.toml"]
-    procs = [subprocess.Popen(args, cwd=root, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    results = []
-    for p in procs:
-        out, err = p.communicate(timeout=600)
-        results.append((p.pid, p.returncode, out, err))
-    return root, results
+# two_measures (tests/conftest.py): two `spmdaq measure` of SHORT started together in one
+# directory; its winner's record is shared with tests/test_resume.py
 
 
 def test_two_measures_started_together_never_write_one_record(two_measures):

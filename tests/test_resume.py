@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -76,10 +77,15 @@ def test_resume_after_the_target_died(tmp_path, die_at, redone, extra):
     assert out["calibration"]["resonance_hz"] == pytest.approx(10e3, rel=0.03)
 
 
-def test_resume_refuses_a_complete_record(tmp_path):
+def test_resume_refuses_a_complete_record(two_measures, tmp_path):
+    # the complete record of a short `spmdaq measure` run (conftest's SHORT, shared with
+    # tests/test_cli_errors.py): a copy, as a refused resume must not change it either
+    root, _ = two_measures
     rec = tmp_path / "run.h5"
-    cfg = tmp_path / "short.toml"
-    cfg.write_text("[excitation]\nduration = 0.5\n[calibration]\nthermal_duration = 1.0\n")
-    assert measure("--config", str(cfg), "--out", str(rec)).returncode == 0
+    shutil.copy(root / "run.h5", rec)
+    with open_record(rec) as before:
+        assert before.complete
+    raw = rec.read_bytes()
     again = measure("--resume", str(rec))
     assert again.returncode == 1 and "complete run record" in again.stderr
+    assert rec.read_bytes() == raw
