@@ -31,7 +31,9 @@ def ramp_run(dev, n=200_000):
 
 
 def test_target_dying_mid_measurement_leaves_an_incomplete_record(tmp_path):
-    cfg = config(tmp_path, "[faults]\ndie_at_sample = 4000000\n")
+    # dies in MIIC's probe on PDMS (it starts near sample 1.9e6, after the calibration and
+    # the PDMS approach): 1.4e6 fewer samples to step than dying in its second trial at 4e6
+    cfg = config(tmp_path, "[faults]\ndie_at_sample = 2600000\n")
     out = tmp_path / "run.h5"
     proc = subprocess.run([sys.executable, "-m", "spmdaq", "measure", "--config", cfg,
                            "--out", str(out), "--json", str(tmp_path / "out.json")],
