@@ -12,6 +12,12 @@ current results lie from the baseline's (max relative difference of J(t), J(t)'s
 moduli, Prony J0; the acceptance is < 0.1 %).
 
     python tools/bench/analyze.py [RECORD] [--repeat 3] [--baseline-ref REF]
+                                  [--results-ref REF]
+
+The baseline predates the as-built twin's analysis (calibration chain, receding contact,
+adhesion: issues 20 and 21), which changed the results of a default-bench record by several
+%: --results-ref compares the results with another commit's instead (e.g. the commit before
+a speed change; run once, untimed), the timing stays against the baseline.
 
 Without RECORD a default-bench record is made first (`spmdaq measure --out run.h5`, ~3 min).
 """
@@ -116,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("record", nargs="?", type=Path, help="run record (default: make one)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--baseline-ref", default=BASELINE_REF)
+    ap.add_argument("--results-ref", help="commit whose results the current ones are compared "
+                    "with (default: the baseline's)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_analyze_") as tmp:
         tmp = Path(tmp)
@@ -130,8 +138,13 @@ def main(argv: list[str] | None = None) -> int:
             walls["baseline"].append(run_analyze(record, tmp / "old.json", base))
             walls["current"].append(run_analyze(record, tmp / "new.json", None))
             walls.setdefault("floor", []).append(import_floor())
+        against = tmp / "old.json"
+        if args.results_ref:
+            (tmp / "results").mkdir()
+            against = tmp / "ref.json"
+            run_analyze(record, against, export_baseline(args.results_ref, tmp / "results"))
         diff = differences(json.loads((tmp / "new.json").read_text()),
-                           json.loads((tmp / "old.json").read_text()))
+                           json.loads(against.read_text()))
     best = {k: min(v) for k, v in walls.items()}
     print(f"spmdaq analyze {record}  (best of {args.repeat}; wall s, child CPU s)")
     print(f"  baseline ({args.baseline_ref}): {best['baseline'][0]:7.2f} s wall "
@@ -142,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
           " (a process that only imports the CLI, the analysis and numba's kernels)")
     print(f"  ratio baseline / current: {best['baseline'][0] / best['current'][0]:.1f}x wall, "
           f"{best['baseline'][1] / best['current'][1]:.1f}x CPU")
-    print("  max relative difference of the results: "
+    ref = args.results_ref or args.baseline_ref
+    print(f"  max relative difference of the results from {ref}'s: "
           + ", ".join(f"{k} {v:.1e}" for k, v in diff.items()))
     ok = best["current"][0] <= 1.0 and max(diff.values()) < 1e-3
     print(f"  acceptance (<= 1.0 s wall, < 0.1 %): {'met' if ok else 'NOT met'}")
