@@ -31,6 +31,8 @@ Pure functions, SI units (m, N, N/m, Hz, S/s).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -79,6 +81,21 @@ def beam_transfer(freq_hz: ArrayLike, *, spring_constant: float, resonance_hz: f
     den = 1.0 + 0.25 * (e + re) * (ei + rei)
     a = 2.0 * sh * s / (k * beta**2 * den)
     b = 2.0 / 3.0 * beta * (s - sh) / den
+    return a, b
+
+
+@functools.lru_cache(maxsize=3)
+def _beam_transfer_on_grid(n: int, sample_rate: float, k: float, f0: float,
+                           q: float) -> tuple[NDArray, NDArray]:
+    """`beam_transfer` on the rfft bins of n samples at sample_rate (S/s), read-only: a map's
+    pixels share their record length and calibration, and the uncertainty budget's resonance
+    and Q moves come back for every pixel (three entries: ~10 MB each on a default record)."""
+    import scipy.fft
+
+    a, b = beam_transfer(scipy.fft.rfftfreq(n, 1.0 / sample_rate), spring_constant=k,
+                         resonance_hz=f0, quality_factor=q)
+    a.setflags(write=False)
+    b.setflags(write=False)
     return a, b
 
 
@@ -147,8 +164,8 @@ class ForceModel:
             raise ValueError(f"the {name} model needs the resonance (> 0 Hz) and Q (> 0), "
                              f"got {resonance_hz!r} Hz and {quality_factor!r}")
         if self.model == "beam":
-            freq, ds, zs = self._spectrum()
-            a, b = beam_transfer(freq, spring_constant=k, resonance_hz=f0, quality_factor=q)
+            _, ds, zs = self._spectrum()
+            a, b = _beam_transfer_on_grid(d.size, self.fs, k, f0, q)
             ps = (ds - b * zs) / a
             ps[0] = 0.0
             if d.size % 2 == 0:
