@@ -21,6 +21,7 @@ adhesion regime's stiffness ratio (JKR-DMT by the Tabor parameter, `spmdaq.conta
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -310,8 +311,7 @@ class _Spectrum:
             x = -ds if st.piezo_actuates == "sample" else h
         forces = ForceModel(ds, x, sample_rate=lay.sample_rate, model=st.cantilever_model)
         radius, angle = tip_parameters(self.cal, st)
-        geom = _tabulated(geometry_function(st.tip_shape, tip_radius=radius * radius_scale,
-                                            tip_half_angle_deg=angle * angle_scale), h)
+        geom = _tabulated(st.tip_shape, radius * radius_scale, angle * angle_scale, h)
         estimator = PeriodicCompliance(h, lay.sample_rate, lay.copy_length, radius,
                                        st.poisson, band=st.band_hz, geometry=geom)
         stage = (ind, forces, geom, estimator)
@@ -355,17 +355,36 @@ class _Spectrum:
         return spec
 
 
-#: Points of the table f(h) is interpolated from (on [0, 1.5 max h]): the laws that solve for
-#: the contact radius (sphere, sphero-cone) cost ~50 ms per 10^4 samples exactly, a table
-#: of this size is exact to ~1e-8 of f on the record's range.
+#: Points of the table f(h) is interpolated from (on [0, top], top >= 1.5 max h): the laws that
+#: solve for the contact radius (sphere, sphero-cone) cost ~50 ms per 10^4 samples exactly,
+#: a table of this size is exact to ~1e-8 of f on the record's range.
 GEOMETRY_TABLE = 20001
+#: Table tops per octave: the top is the smallest 2^(k / TOPS_PER_OCTAVE) m at or above
+#: 1.5 max h (at most 9 % above it), so records of similar depth (a map's pixels) share a
+#: table.
+TOPS_PER_OCTAVE = 8
 
 
-def _tabulated(geom, h: np.ndarray):
-    """f(h) of the tip law by linear interpolation on GEOMETRY_TABLE points of [0, 1.5 max h]
-    (m -> m^2; h < 0 counts as 0, beyond the table the exact law;
-    `spmdaq.contact.geometry.TabulatedLaw`, whose docstring states the accuracy)."""
-    return TabulatedLaw(geom, 1.5 * max(float(np.max(h)), 1e-12), GEOMETRY_TABLE)
+def _tabulated(shape: str, radius: float, angle: float, h: np.ndarray) -> TabulatedLaw:
+    """f(h) of the tip law (`geometry_function(shape, tip_radius=radius m,
+    tip_half_angle_deg=angle)`) by linear interpolation on GEOMETRY_TABLE points of [0, top],
+    top the TOPS_PER_OCTAVE ladder's step at or above 1.5 max h (m -> m^2; h < 0 counts as
+    0, beyond the table the exact law; `spmdaq.contact.geometry.TabulatedLaw`, whose
+    docstring states the accuracy). The last few tables are kept."""
+    top = 1.5 * max(float(np.max(h)), 1e-12)
+    k = math.ceil(TOPS_PER_OCTAVE * math.log2(top))
+    if 2.0 ** (k / TOPS_PER_OCTAVE) < top:  # log2's rounding
+        k += 1
+    return _table(shape, float(radius), float(angle), 2.0 ** (k / TOPS_PER_OCTAVE))
+
+
+@functools.lru_cache(maxsize=8)
+def _table(shape: str, radius: float, angle: float, top: float) -> TabulatedLaw:
+    law = TabulatedLaw(geometry_function(shape, tip_radius=radius, tip_half_angle_deg=angle),
+                       top, GEOMETRY_TABLE)
+    for a in (law.grid, law.table, law._slope):
+        a.setflags(write=False)
+    return law
 
 
 def _receding_bias(spectrum_of: _Spectrum, series, spec) -> np.ndarray:
