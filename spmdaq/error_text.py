@@ -61,9 +61,16 @@ def words(name: str) -> str:
     return spaced.lower()
 
 
+#: Where a library writes a formatted traceback into an exception's or a log record's text
+#: (python-can's socketcand: "Failed to receive: ... Traceback (most recent call last): ...").
+TRACEBACK = "Traceback (most recent call last)"
+
+
 def scrub(text: str, names: set[str] | None = None) -> str:
     """`text` without exception class names: a `Name: ` prefix is dropped, a bare name
-    (`(KeyError)`) becomes words; whitespace collapsed to single spaces."""
+    (`(KeyError)`) becomes words; a traceback written into the text is cut off (TRACEBACK);
+    whitespace collapsed to single spaces."""
+    text = text.split(TRACEBACK)[0]
     names = exception_names() if names is None else names
     if names:
         alternatives = "|".join(sorted((re.escape(n) for n in names), key=len, reverse=True))
@@ -97,4 +104,4 @@ def one_line(exc: BaseException) -> str:
     return text
 
 
-__all__ = ["exception_names", "one_line", "scrub", "words"]
+__all__ = ["TRACEBACK", "exception_names", "one_line", "scrub", "words"]

@@ -593,6 +593,27 @@ def test_library_log_records_reach_the_log_as_one_line_without_traceback():
                              "Connection reset by peer")]
 
 
+def test_an_exception_text_with_a_library_traceback_reads_as_its_first_part():
+    """python-can's socketcand raises CanOperationError(f"Failed to receive: {exc}
+    {traceback.format_exc()}"); the stage wraps it (StageError "stage link failed: ..."):
+    the console's and the CLI's one line stops before the traceback."""
+    import can
+
+    from spmdaq.driver.stage import StageError
+    from spmdaq.error_text import one_line
+
+    tb = ('Traceback (most recent call last):\n  File "socketcand.py", line 285, in '
+          '_recv_internal\n    chunk = self.__socket.recv(1024)\nConnectionResetError: '
+          '[Errno 104] Connection reset by peer\n')
+    inner = can.CanOperationError(f"Failed to receive: [Errno 104] Connection reset by peer "
+                                  f" {tb}")
+    got = one_line(StageError(f"stage link failed: {inner}"))
+    # lower(): under pytest "Failed" is also an exception class's name (pytest's), in words
+    assert got.lower() == ("stage link failed: failed to receive: [errno 104] connection "
+                           "reset by peer")
+    assert "Traceback" not in got and "\n" not in got
+
+
 # ------------------------------------------------------------------------ the operator's day
 
 # cheap settings: these tests check the console's guidance, reuse, resume and records, not

@@ -33,7 +33,7 @@ from spmdaq.console.errors import ConsoleError, describe
 from spmdaq.console.session import EMU_URL, Session
 from spmdaq.console.state import ConsoleState
 from spmdaq.console.view import render, render_text
-from spmdaq.error_text import scrub, words
+from spmdaq.error_text import TRACEBACK, scrub, words
 
 REFRESH_HZ = 4.0
 CTRL_C, CTRL_D, CTRL_U = "\x03", "\x04", "\x15"
@@ -405,7 +405,7 @@ class _LogToConsole(logging.Handler):
             level = "error" if record.levelno >= logging.ERROR else "warning"
             # one line for the operator: some libraries (python-can's socketcand) put a
             # formatted traceback into the message text itself
-            text = record.getMessage().split("Traceback (most recent call last)")[0]
+            text = record.getMessage().split(TRACEBACK)[0]
             text = " ".join(text.split()) or "(no message)"
             self.session.log(level, f"{record.name}: {text}")
         except Exception:  # logging must never break the console
