@@ -270,3 +270,31 @@ def test_borrowed_views_alias_their_arrays_and_are_not_counted() -> None:
     np.testing.assert_array_equal(base, expected)
     assert (sys.getrefcount(a), sys.getrefcount(base)) == refs
     assert borrowed(a) is a
+
+
+@pytest.mark.parametrize("overrides", [{}, {"cantilever.integrator": "exact"},
+                                       {"contact.model": "creep_form"}])
+def test_every_site_calls_the_kernel_with_one_signature(overrides) -> None:
+    """The kernel is compiled once per argument signature (dtype, ndim and layout of every
+    array): a Fortran-ordered table on one site only (PDMS's MDR state conversion, a LAPACK
+    inverse) compiled it a second time in the middle of a measurement, ~1 min on a fresh
+    install, inside a stage move the host times out after 60 s. Every site's tables have
+    the same numba types."""
+    import numba
+
+    from firmware_sim.config import sample_names
+    from firmware_sim.sites import is_pattern
+
+    config = fs.load_config().replace(**overrides)
+    sites = [s for s in sample_names(config) if not is_pattern(config, s)]
+    assert {"pdms", "sapphire", "step_standard", "ref_elastomer"} <= set(sites)
+    types = {}
+    for site in sites:
+        p = plant_params(config, site)
+        types[site] = {name: numba.typeof(v) for name, v in vars(p).items()
+                       if isinstance(v, np.ndarray)}
+        assert all(v.flags.c_contiguous for v in vars(p).values() if isinstance(v, np.ndarray))
+    first = types[sites[0]]
+    for site in sites[1:]:
+        assert types[site] == first, {k: (first[k], t) for k, t in types[site].items()
+                                      if first[k] != t}

@@ -10,7 +10,7 @@ linear between samples.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from scipy.linalg import expm
@@ -238,6 +238,15 @@ class PlantParams:
     ex_pz: np.ndarray  # ExactTables.pz
     ex_out: np.ndarray  # ExactTables.out
     ex_zf: np.ndarray  # ExactTables.zf
+
+    def __post_init__(self) -> None:
+        # every table C-contiguous, so every site calls the kernel with one signature: a
+        # Fortran-ordered one (PDMS's mdr_v, from a LAPACK inverse) compiled step_block a
+        # second time, ~1 min on a fresh install, inside a stage move the host times
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray) and not value.flags.c_contiguous:
+                object.__setattr__(self, f.name, np.ascontiguousarray(value))
 
     @property
     def latency(self) -> int:
