@@ -242,7 +242,8 @@ class PlantParams:
     def __post_init__(self) -> None:
         # every table C-contiguous, so every site calls the kernel with one signature: a
         # Fortran-ordered one (PDMS's mdr_v, from a LAPACK inverse) compiled step_block a
-        # second time, ~1 min on a fresh install, inside a stage move the host times
+        # second time, ~1 min on a fresh install, inside a stage move the host times out
+        # after 60 s
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, np.ndarray) and not value.flags.c_contiguous:
