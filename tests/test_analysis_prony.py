@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import scipy.optimize
 from scipy import integrate
 
 from spmdaq.analysis import (
@@ -294,6 +295,39 @@ def test_coherence_weights():
     w = coherence_weights(np.array([0.0, 0.5, 0.9, 1.0]), n_averages=5)
     np.testing.assert_allclose(w[:3], [0.0, 10.0, 90.0])
     assert w[3] == 1e6
+
+
+def test_a_warm_start_continues_the_cold_fit_of_a_nearby_spectrum():
+    """The fit of J / b (b a smooth few-% correction, like the receding-contact bias) from the
+    fit of J alone reaches the two-start cold fit of J / b, in fewer evaluations."""
+    data = noisy(SEED_PDMS, 0.005, seed=11)
+    b = 1.0 + 0.03 * np.exp(-FREQ / 800.0) * np.exp(0.02j * np.log(FREQ + 1.0))
+    first = fit_prony(FREQ, data, n_terms=4)
+    cold = fit_prony(FREQ, data / b, n_terms=4)
+    calls = {"warm": 0, "cold": 0}
+    real = scipy.optimize.least_squares
+
+    def counted(kind):
+        def run(*a, **k):
+            out = real(*a, **k)
+            calls[kind] += out.nfev
+            return out
+        return run
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(scipy.optimize, "least_squares", counted("warm"))
+        warm = fit_prony(FREQ, data / b, n_terms=4, start=first.series)
+        mp.setattr(scipy.optimize, "least_squares", counted("cold"))
+        fit_prony(FREQ, data / b, n_terms=4)
+    # the correction moved the optimum by much more than the agreement asked of the two
+    assert np.max(np.abs(cold.series.tau_i / first.series.tau_i - 1)) > 1e-3
+    np.testing.assert_allclose(warm.series.tau_i, cold.series.tau_i, rtol=1e-6)
+    np.testing.assert_allclose(warm.series.Ji, cold.series.Ji, rtol=1e-6)
+    assert warm.series.J0 == pytest.approx(cold.series.J0, rel=1e-8)
+    assert warm.J0_std == pytest.approx(cold.J0_std, rel=1e-5)
+    assert 0 < calls["warm"] < calls["cold"] / 2
+    with pytest.raises(ValueError, match="terms"):
+        fit_prony(FREQ, data, n_terms=3, start=first.series)
 
 
 @pytest.mark.parametrize(

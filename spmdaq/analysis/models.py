@@ -164,14 +164,18 @@ def identifiable(m: ModelFit) -> bool:
 
 
 def fit_prony_model(freq_hz: NDArray, J: NDArray, weights: NDArray, *,
-                    n_terms: int = 0) -> ModelFit:
-    """Prony fit with n_terms terms, or (n_terms = 0) the number picked by BIC."""
+                    n_terms: int = 0, start: PronySeries | None = None) -> ModelFit:
+    """Prony fit with n_terms terms, or (n_terms = 0) the number picked by BIC; start: a
+    series of n_terms terms to refine from alone (`fit_prony`'s warm start; n_terms > 0)."""
     f = np.asarray(freq_hz, float)
     data = np.asarray(J, complex)
     w = np.asarray(weights, float)
     omega = 2 * np.pi * f
     if n_terms > 0:
-        return _prony_model(fit_prony(f, data, n_terms=n_terms, weights=w), omega, data, w)
+        return _prony_model(fit_prony(f, data, n_terms=n_terms, weights=w, start=start),
+                            omega, data, w)
+    if start is not None:
+        raise ValueError("a warm start needs a fixed number of terms (n_terms > 0)")
     best, candidates, since = None, {}, 0
     for n in range(1, MAX_TERMS + 1):
         if 2 * f.size <= 2 * n + 1:
@@ -293,11 +297,13 @@ def fit_kww(freq_hz: NDArray, J: NDArray, weights: NDArray) -> ModelFit:
 
 
 def fit_model(freq_hz: NDArray, J: NDArray, weights: NDArray, *, model: str = "auto",
-              prony_terms: int = 0) -> tuple[ModelFit, ModelFit]:
-    """(chosen model, best Prony fit). model: "prony" | "kww" | "auto" (lower BIC)."""
+              prony_terms: int = 0, prony_start: PronySeries | None = None
+              ) -> tuple[ModelFit, ModelFit]:
+    """(chosen model, best Prony fit). model: "prony" | "kww" | "auto" (lower BIC);
+    prony_start: the Prony fit's warm start (`fit_prony_model`, prony_terms > 0)."""
     if model not in MODEL_KINDS:
         raise ValueError(f"analysis.model must be one of {MODEL_KINDS}, got {model!r}")
-    prony = fit_prony_model(freq_hz, J, weights, n_terms=prony_terms)
+    prony = fit_prony_model(freq_hz, J, weights, n_terms=prony_terms, start=prony_start)
     if model == "prony":
         return prony, prony
     kww = fit_kww(freq_hz, J, weights)

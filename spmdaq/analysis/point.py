@@ -586,7 +586,8 @@ def _analyze(sample: SiteData, reference: SiteData, layout: CaptureLayout,
         f_fit, j_fit, w_fit2 = log_bands(spec.freq_hz, spec.J, weights)
         w_fit = w_fit2 if np.all(np.isfinite(w_fit2)) and np.any(w_fit2 > 0) else w_fit
         chosen, prony = fit_model(f_fit, j_fit, w_fit, model=chosen.kind,
-                                  prony_terms=prony.prony.series.Ji.size)
+                                  prony_terms=prony.prony.series.Ji.size,
+                                  prony_start=prony.prony.series)
         receding_type_b = {"receding_contact": RECEDING_CORRECTION_SHARE * float(
             np.sqrt(np.mean(np.abs(b - 1.0) ** 2)))}
     h_mean = float(ind.static_indentation)

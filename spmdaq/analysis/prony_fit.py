@@ -179,6 +179,7 @@ def fit_prony(
     weights: ArrayLike | None = None,
     tau_bounds: tuple[float, float] | None = None,
     max_nfev: int = 2000,
+    start: PronySeries | None = None,
 ) -> PronyFit:
     """Fit ``J*(w) = J0 + sum Ji jw tau_i/(1 + jw tau_i)`` to a measured spectrum.
 
@@ -186,8 +187,11 @@ def fit_prony(
     n_terms: number of Prony terms; weights: optional non-negative per-point weights on the
     squared relative residuals (e.g. :func:`coherence_weights`); tau_bounds: ``(min, max)``
     retardation time in s (default :func:`default_tau_bounds`); max_nfev: evaluation budget of
-    each refinement (``PronyFit.converged`` is False when one of them used it up). See the
-    module docstring for the method. Raises ValueError for inconsistent input.
+    each refinement (``PronyFit.converged`` is False when one of them used it up); start: a
+    series of ``n_terms`` terms to refine from alone, in place of the two NNLS starts (a warm
+    start: the fit of a nearby spectrum, whose basin it continues; its retardation times are
+    clipped into ``tau_bounds``). See the module docstring for the method. Raises ValueError
+    for inconsistent input.
     """
     f = np.asarray(freq_hz, dtype=float)
     data = np.asarray(J, dtype=complex)
@@ -219,7 +223,13 @@ def fit_prony(
     log_grid = np.linspace(*log_bounds, n_grid)
 
     starts = []
-    for sign in (-1.0, 1.0):
+    if start is not None:
+        ji = np.asarray(start.Ji, dtype=float)
+        if ji.shape != (n,) or np.shape(start.tau_i) != (n,):
+            raise ValueError(f"start has {ji.size} terms, the fit {n}")
+        starts.append(np.concatenate([[start.J0], ji, np.log(start.tau_i)])
+                      / np.concatenate([np.full(n + 1, problem.scale), np.ones(n)]))
+    for sign in (-1.0, 1.0) if start is None else ():
         x, _ = problem.nnls(np.exp(log_grid), sign)
         log_tau = _reduce(problem, log_grid, x[1:], n, sign, log_bounds)
         amplitudes, _ = problem.nnls(np.exp(log_tau), sign)
