@@ -373,6 +373,36 @@ def test_pull_off_coefficient_limits_and_tabor():
     assert lam > 100 and w == pytest.approx(1e-9 / (1.5 * np.pi * 57e-9), rel=0.02)
 
 
+def test_pull_off_table_holds_the_minimisation_to_its_stated_accuracy():
+    """chi(lambda) read from the shipped table (cubic Hermite in log10 lambda) against the
+    minimisation of Maugis-Dugdale's load at lambdas between its nodes (3e-10 where the load
+    is not flat to rounding, 2e-9 at the DMT end), and the table's nodes against the
+    minimisation made again (tools/pull_off_table.py)."""
+    from spmdaq.contact import adhesion as A
+
+    rng = np.random.default_rng(3)
+    x = rng.uniform(*A.PULL_OFF_RANGE, 400)
+    got = A.pull_off_coefficients(10.0**x)
+    want = np.array([A._pull_off_exact(10.0**v) for v in x])
+    steep = x >= -4.0
+    assert np.max(np.abs(got - want)[steep]) < 3e-10
+    assert np.max(np.abs(got - want)) < 2e-9
+    # between the nodes, not on them (where the interpolation is the node's value)
+    nodes = A.pull_off_grid()
+    assert np.min(np.abs((x[:, None] - nodes[None, :]))) > 1e-6
+    with np.load(A.PULL_OFF_TABLE) as z:
+        stored, slope = z["chi"], z["dchi_dlog10"]
+    for k in (0, 150, 420, 560, 700, nodes.size - 1):
+        assert stored[k] == pytest.approx(A._pull_off_exact(10.0 ** nodes[k]), abs=1e-14)
+    # the slope: chi falls from DMT to JKR, steepest at lambda ~ 1 (Maugis 1992, Fig. 5)
+    assert np.all(slope <= 1e-9) and -0.5 < float(slope.min()) < -0.1
+    assert abs(float(nodes[np.argmin(slope)])) < 0.5
+    with pytest.raises(ValueError, match="finite"):
+        A.pull_off_coefficients([0.5, float("nan")])
+    with pytest.raises(ValueError, match=">= 0"):
+        A.pull_off_coefficient(-1.0)
+
+
 def test_jkr_law_pull_off_and_stiffness_against_the_parametric_solution():
     from spmdaq.contact.adhesion import (
         jkr_contact_radius,

@@ -126,14 +126,19 @@ def test_chunked_tasks_on_a_two_process_cluster_give_the_in_process_maps(bench_m
     assert np.array(local["maps"]["instantaneous_modulus"]).shape == (GRID[1], nx)
 
 
-def test_pull_off_coefficients_are_the_single_points_to_the_bit():
+def test_pull_off_coefficients_hold_the_maugis_dugdale_minimum():
+    """The batch's chi(lambda) (the table) against Maugis-Dugdale's load minimised lambda by
+    lambda, across both limits and the tabulated range's end; one at a time the same bits."""
     rng = np.random.default_rng(7)
     lam = np.concatenate([np.geomspace(1e-7, 2e6, 160), 10 ** rng.uniform(-4.5, 3.0, 120),
-                          [0.0, 1e-6, kernel.LAMBDA_SEARCH_MIN, kernel.LAMBDA_SEARCH_MAX]])
-    want = np.array([adhesion.pull_off_coefficient(float(x)) for x in lam])
+                          [0.0, 1e-6, 10 ** adhesion.PULL_OFF_RANGE[1]]])
+    want = np.array([adhesion._pull_off_exact(float(x)) for x in lam])
     got = kernel.pull_off_coefficients(lam)
-    np.testing.assert_array_equal(got, want)
-    assert got[0] == 2.0 and np.all((got > 1.49) & (got <= 2.0))  # DMT 2 .. JKR 1.5
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-9)
+    beyond = lam > 10 ** adhesion.PULL_OFF_RANGE[1]
+    np.testing.assert_array_equal(got[beyond], want[beyond])  # the minimisation itself there
+    np.testing.assert_array_equal(got, [adhesion.pull_off_coefficient(float(x)) for x in lam])
+    assert got[-3] == 2.0 and np.all((got > 1.49) & (got <= 2.0))  # DMT 2 .. JKR 1.5
 
 
 def test_adhesive_stiffness_ratios_are_the_single_points_to_the_bit():

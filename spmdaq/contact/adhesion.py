@@ -10,14 +10,17 @@ force). Pure functions, SI units (N, m).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 __all__ = ["DMT_LIMIT", "JKR_LIMIT", "MAUGIS_PER_TABOR", "Z0", "contact_force",
            "adhesive_stiffness_ratio", "jkr_contact_radius", "jkr_indentation",
-           "jkr_stiffness_ratio", "maugis_dugdale", "pull_off_coefficient", "pull_off_force",
+           "jkr_stiffness_ratio", "maugis_dugdale", "pull_off_coefficient",
+           "pull_off_coefficients", "pull_off_force",
            "tabor_parameter", "transition_weight", "work_of_adhesion"]
 
 SMOOTH = 9  # samples of the moving average before the minimum is taken
@@ -104,9 +107,27 @@ def maugis_dugdale(maugis_lambda: float, u: ArrayLike) -> tuple[np.ndarray, ...]
     return a, p, d
 
 
-def pull_off_coefficient(maugis_lambda: float) -> float:
-    """chi in F_c = chi pi w R: the minimum of Maugis-Dugdale's load, 2 at lambda -> 0 (DMT),
-    1.5 as lambda -> inf (JKR); DMT and JKR taken outside [1e-6, 1e6]."""
+#: chi(lambda) tabulated (`tools/pull_off_table.py`, `_pull_off_exact` at every node): its
+#: value and d chi / d log10 lambda on a uniform grid of PULL_OFF_PER_DECADE nodes per decade
+#: of log10 lambda over PULL_OFF_RANGE, read between the nodes by cubic Hermite interpolation.
+#: Against the minimisation: within 3e-10 for lambda in [1e-4, 10^2.5], within 2e-9 on
+#: [1e-6, 1e-4], where the load is flat to rounding and the minimisation's own value scatters
+#: by ~2e-10 (tests/test_contact.py). Beyond 10^2.5 the minimisation itself (its minimum is
+#: rounding noise there, 1e-5 of chi at 5e5, and chi is 1.5 to 2e-6).
+PULL_OFF_TABLE = Path(__file__).with_name("pull_off_chi.npz")
+PULL_OFF_RANGE = (-6.0, 2.5)
+PULL_OFF_PER_DECADE = 100
+
+
+def pull_off_grid() -> np.ndarray:
+    """The table's nodes, log10 lambda."""
+    lo, hi = PULL_OFF_RANGE
+    return np.linspace(lo, hi, int(round((hi - lo) * PULL_OFF_PER_DECADE)) + 1)
+
+
+def _pull_off_exact(maugis_lambda: float) -> float:
+    """chi(lambda) by minimising Maugis-Dugdale's load over log u: the 4001-point grid's
+    minimum, then scipy's bounded Brent search between its neighbours (xatol 1e-10)."""
     lam = float(maugis_lambda)
     if lam <= 1e-6:
         return 2.0
@@ -122,6 +143,51 @@ def pull_off_coefficient(maugis_lambda: float) -> float:
                            bounds=(lo, hi), method="bounded",
                            options={"xatol": 1e-10})
     return float(-min(best.fun, p[i]))
+
+
+@functools.lru_cache(maxsize=1)
+def _pull_off_table() -> tuple[np.ndarray, np.ndarray]:
+    with np.load(PULL_OFF_TABLE) as z:
+        x, chi, slope = z["log10_lambda"], z["chi"], z["dchi_dlog10"]
+    if not np.array_equal(x, pull_off_grid()):
+        raise RuntimeError(f"{PULL_OFF_TABLE.name} was made on another grid: run "
+                           "tools/pull_off_table.py")
+    chi.setflags(write=False)
+    slope.setflags(write=False)
+    return chi, slope
+
+
+def pull_off_coefficients(maugis_lambda: ArrayLike) -> np.ndarray:
+    """chi in F_c = chi pi w R for each Maugis lambda (dimensionless, >= 0; array of any
+    shape): the minimum of Maugis-Dugdale's load, 2 at lambda -> 0 (DMT), 1.5 as lambda ->
+    inf (JKR); DMT and JKR taken outside [1e-6, 1e6]; the table (PULL_OFF_TABLE, its accuracy
+    stated there) up to 10^2.5, the minimisation above. Raises ValueError for a negative or
+    non-finite lambda."""
+    lam = np.asarray(maugis_lambda, dtype=float)
+    if not np.all(np.isfinite(lam)) or np.any(lam < 0):
+        raise ValueError("Maugis lambda must be finite and >= 0")
+    out = np.where(lam <= 1e-6, 2.0, 1.5)
+    lo, hi = PULL_OFF_RANGE
+    tab = (lam > 1e-6) & (lam <= 10.0**hi)
+    if np.any(tab):
+        chi, slope = _pull_off_table()
+        step = 1.0 / PULL_OFF_PER_DECADE
+        s = (np.log10(lam[tab]) - lo) * PULL_OFF_PER_DECADE
+        i = np.clip(np.floor(s).astype(np.intp), 0, chi.size - 2)
+        t = s - i
+        u = 1.0 - t
+        out[tab] = ((1.0 + 2.0 * t) * u * u * chi[i] + t * u * u * step * slope[i]
+                    + t * t * (3.0 - 2.0 * t) * chi[i + 1] - t * t * u * step * slope[i + 1])
+    for k in np.flatnonzero((lam > 10.0**hi) & (lam < 1e6)):
+        out.flat[k] = _pull_off_exact(float(lam.flat[k]))
+    return out
+
+
+def pull_off_coefficient(maugis_lambda: float) -> float:
+    """chi in F_c = chi pi w R: the minimum of Maugis-Dugdale's load, 2 at lambda -> 0 (DMT),
+    1.5 as lambda -> inf (JKR); DMT and JKR taken outside [1e-6, 1e6]
+    (`pull_off_coefficients` of one lambda, the same bits)."""
+    return float(pull_off_coefficients(np.array([float(maugis_lambda)]))[0])
 
 
 def transition_weight(maugis_lambda: float) -> float:

@@ -11,9 +11,9 @@ stage by stage for all its pixels, and shares or batches what a chunk has in com
 - batched over the chunk: the adhesion regime's stiffness correction of every spectrum
   (the single point's costliest step on an adhesive sample, ~60 ms per spectrum, three
   spectra per pixel): the work-of-adhesion fixed points of all pixels' contact moduli run
-  in lock-step, and their Maugis-Dugdale pull-off minima (`pull_off_coefficients`: the
-  same grid bracket, and scipy's bounded Brent search replayed for all of them at once,
-  operation for operation);
+  in lock-step, their Maugis-Dugdale pull-off coefficients read from the table for all of
+  them at once (`spmdaq.contact.adhesion.pull_off_coefficients`, which the single point's
+  `pull_off_coefficient` reads one at a time);
 - per pixel, through the single point's own code (so a change there is followed): the
   spectra (`_Spectrum`, whose nominal stage also serves the budget's moved resonance and
   Q), the model fits, the receding-contact correction, the uncertainty budget.
@@ -26,7 +26,6 @@ function, so its status line is the single point's. SI units (m, N, s, Hz, Pa, 1
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
@@ -48,159 +47,17 @@ from spmdaq.analysis.point import (
 )
 from spmdaq.analysis.prony_fit import coherence_weights
 from spmdaq.analysis.uncertainty import THERMAL_STD_SCATTER, output_sensitivities, propagate
-from spmdaq.contact.adhesion import MAUGIS_PER_TABOR, Z0, jkr_point, jkr_table, pull_off_force
+from spmdaq.contact.adhesion import (
+    MAUGIS_PER_TABOR,
+    Z0,
+    jkr_point,
+    jkr_table,
+    pull_off_coefficients,
+    pull_off_force,
+)
 from spmdaq.contact.geometry import geometry_function, geometry_log_slopes
 
 __all__ = ["adhesive_stiffness_ratios", "analyze_chunk", "pull_off_coefficients"]
-
-#: Maugis lambdas above this go to the single point's own search: there Maugis-Dugdale's load
-#: near its minimum is rounding noise (cancellation), and which noisy minimum a search ends
-#: on depends on its path (1e-5 of chi at lambda 5e5).
-LAMBDA_SEARCH_MAX = 300.0
-#: ... and below this (the DMT end), where the load is flat to rounding over much of the u
-#: grid and the grid's first minimum may lie anywhere on it.
-LAMBDA_SEARCH_MIN = 1e-4
-#: The u grid of `pull_off_coefficient` (and its logs) and the subgrid stride of its minimum.
-_PULL_OFF_U = np.geomspace(1e-9, 1e9, 4001)
-_PULL_OFF_LOG = np.log(_PULL_OFF_U)
-STRIDE = 40
-
-
-# --- the adhesion regime, vectorised (spmdaq.contact.adhesion, element by element) ---------
-
-_C_POW = np.frompyfunc(math.pow, 2, 1)
-
-
-def _maugis_load(lam: NDArray, u: NDArray, scalar: bool = False) -> NDArray:
-    """P_ of `spmdaq.contact.adhesion.maugis_dugdale` for an array of lambdas (broadcast
-    against u), the same operations in the same order (so the same bits). scalar: as the
-    single point computes it for one u (a numpy scalar), whose a**3 is C's pow, where an
-    array's power may take a SIMD pow that differs in the last bit."""
-    m2 = 1.0 + u * u
-    at = np.arctan(u)
-    c2 = 0.5 * lam * (u + (m2 - 2.0) * at)
-    c1 = 4.0 * lam * lam / 3.0 * (u * at - np.sqrt(m2) + 1.0)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        a = 2.0 / (c1 + np.sqrt(c1 * c1 + 4.0 * c2))
-        a3 = _C_POW(a, 3).astype(float) if scalar else a**3
-        return a3 - lam * a * a * (u + m2 * at)
-
-
-def _grid_argmin(lam: NDArray) -> NDArray:
-    """np.nanargmin over the 4001-point u grid of `pull_off_coefficient` of each lambda's
-    load, found on every STRIDE-th point and then on the points around that one (the load
-    has one minimum in log u for lambda <= LAMBDA_SEARCH_MAX); -1 where that is in doubt."""
-    coarse = _maugis_load(lam[:, None], _PULL_OFF_U[None, ::STRIDE])
-    coarse = np.where(np.isnan(coarse), np.inf, coarse)
-    j = np.argmin(coarse, axis=1) * STRIDE
-    lo = np.clip(j - 2 * STRIDE, 0, _PULL_OFF_U.size - 4 * STRIDE - 1)
-    idx = lo[:, None] + np.arange(4 * STRIDE + 1)[None, :]
-    fine = _maugis_load(lam[:, None], _PULL_OFF_U[idx])
-    bad = np.all(np.isnan(fine), axis=1)
-    k = np.nanargmin(np.where(bad[:, None], 0.0, fine), axis=1)
-    i = idx[np.arange(lam.size), k]
-    # the window's own minimum must be inside it (else the coarse step missed the valley)
-    edge = ((k == 0) & (lo > 0)) | ((k == 4 * STRIDE) & (lo + 4 * STRIDE < _PULL_OFF_U.size - 1))
-    return np.where(bad | edge, -1, i)
-
-
-def _bounded_brent(lam: NDArray, x1: NDArray, x2: NDArray, xatol: float = 1e-10,
-                   maxfun: int = 500) -> NDArray:
-    """scipy.optimize.minimize_scalar(method="bounded") of the load over log u on [x1, x2]
-    for each lambda, in lock-step: scipy's `_minimize_scalar_bounded` step for step (the
-    same floating-point operations per element, so the same result). Returns fun."""
-    sqrt_eps = math.sqrt(2.2e-16)
-    golden_mean = 0.5 * (3.0 - math.sqrt(5.0))
-
-    def func(lm, x):
-        return _maugis_load(lm, np.exp(x), scalar=True)
-
-    a, b = x1.copy(), x2.copy()
-    fulc = a + golden_mean * (b - a)
-    nfc, xf = fulc.copy(), fulc.copy()
-    rat = np.zeros_like(a)
-    e = np.zeros_like(a)
-    fx = func(lam, xf)
-    num = np.ones(a.shape, int)
-    ffulc, fnfc = fx.copy(), fx.copy()
-    xm = 0.5 * (a + b)
-    tol1 = sqrt_eps * np.abs(xf) + xatol / 3.0
-    tol2 = 2.0 * tol1
-    act = np.flatnonzero(np.abs(xf - xm) > (tol2 - 0.5 * (b - a)))
-    while act.size:
-        A, B, XF, XM, T1, T2 = a[act], b[act], xf[act], xm[act], tol1[act], tol2[act]
-        E, RAT, FX, NFC, FULC = e[act], rat[act], fx[act], nfc[act], fulc[act]
-        FFULC, FNFC = ffulc[act], fnfc[act]
-        par = np.abs(E) > T1
-        with np.errstate(invalid="ignore", divide="ignore"):
-            r = (XF - NFC) * (FX - FFULC)
-            q = (XF - FULC) * (FX - FNFC)
-            p = (XF - FULC) * q - (XF - NFC) * r
-            q = 2.0 * (q - r)
-            p = np.where(q > 0.0, -p, p)
-            q = np.abs(q)
-            r = E
-            accept = par & (np.abs(p) < np.abs(0.5 * q * r)) & (p > q * (A - XF)) & \
-                (p < q * (B - XF))
-            rat_p = (p + 0.0) / q
-        x_p = XF + rat_p
-        near = ((x_p - A) < T2) | ((B - x_p) < T2)
-        si = np.sign(XM - XF) + ((XM - XF) == 0)
-        rat_p = np.where(near, T1 * si, rat_p)
-        e_g = np.where(XF >= XM, A - XF, B - XF)
-        golden = ~accept
-        E = np.where(golden, e_g, np.where(par, RAT, E))
-        RAT = np.where(golden, golden_mean * e_g, rat_p)
-        si = np.sign(RAT) + (RAT == 0)
-        X = XF + si * np.maximum(np.abs(RAT), T1)
-        FU = func(lam[act], X)
-        better = FU <= FX
-        A_new = np.where(better, np.where(X >= XF, XF, A), np.where(X < XF, X, A))
-        B_new = np.where(better, np.where(X >= XF, B, XF), np.where(X < XF, B, X))
-        c1 = ~better & ((FU <= FNFC) | (NFC == XF))
-        c2 = ~better & ~c1 & ((FU <= FFULC) | (FULC == XF) | (FULC == NFC))
-        fulc[act] = np.where(better | c1, NFC, np.where(c2, X, FULC))
-        ffulc[act] = np.where(better | c1, FNFC, np.where(c2, FU, FFULC))
-        nfc[act] = np.where(better, XF, np.where(c1, X, NFC))
-        fnfc[act] = np.where(better, FX, np.where(c1, FU, FNFC))
-        xf[act] = np.where(better, X, XF)
-        fx[act] = np.where(better, FU, FX)
-        a[act], b[act], e[act], rat[act] = A_new, B_new, E, RAT
-        xm[act] = 0.5 * (A_new + B_new)
-        tol1[act] = sqrt_eps * np.abs(xf[act]) + xatol / 3.0
-        tol2[act] = 2.0 * tol1[act]
-        num[act] += 1
-        keep = (np.abs(xf[act] - xm[act]) > (tol2[act] - 0.5 * (b[act] - a[act]))) & \
-            (num[act] < maxfun)
-        act = act[keep]
-    return fx
-
-
-def pull_off_coefficients(maugis_lambda: Sequence[float] | NDArray) -> NDArray:
-    """chi(lambda) of `spmdaq.contact.adhesion.pull_off_coefficient` for an array of Maugis
-    lambdas, to the bit: the same 4001-point bracket (its minimum found on a coarse subgrid
-    and then around it) and scipy's bounded Brent search run for all lambdas in lock-step.
-    Lambdas outside [LAMBDA_SEARCH_MIN, LAMBDA_SEARCH_MAX] (or with a doubtful bracket) go
-    to the single point's own function. Dimensionless; 2 at lambda <= 1e-6, 1.5 at >= 1e6."""
-    from spmdaq.contact.adhesion import pull_off_coefficient
-
-    lam = np.asarray(maugis_lambda, dtype=float).ravel()
-    out = np.where(lam <= 1e-6, 2.0, 1.5)
-    inside = (lam > 1e-6) & (lam < 1e6)
-    mid = np.flatnonzero(inside & (lam >= LAMBDA_SEARCH_MIN) & (lam <= LAMBDA_SEARCH_MAX))
-    i = _grid_argmin(lam[mid]) if mid.size else np.zeros(0, int)
-    own = inside & ((lam < LAMBDA_SEARCH_MIN) | (lam > LAMBDA_SEARCH_MAX))
-    for k in np.concatenate([np.flatnonzero(own), mid[i < 0]]):
-        out[k] = pull_off_coefficient(float(lam[k]))
-    mid, i = mid[i >= 0], i[i >= 0]
-    if mid.size:
-        lm = lam[mid]
-        p_i = _maugis_load(lm, _PULL_OFF_U[i])
-        lo = _PULL_OFF_LOG[np.maximum(i - 1, 0)]
-        hi = _PULL_OFF_LOG[np.minimum(i + 1, _PULL_OFF_U.size - 1)]
-        fun = _bounded_brent(lm, lo, hi)
-        out[mid] = -np.minimum(fun, p_i)
-    return out
 
 
 def _work_of_adhesion(pull_off: Sequence[float], tip_radius: float,
