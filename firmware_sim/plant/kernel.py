@@ -345,6 +345,19 @@ def _contact_mdr(s_eff, s_eff0, kk, adhesion, geo, cum, mat, vmat, vinv, e_eff, 
 
 
 @njit(cache=True)
+def _contact_mdr_call(s_eff, s_eff0, kk, adhesion, geo, cum, mat, vmat, vinv, e_eff, el, glob,
+                      scratch, state):
+    """`_contact_mdr` behind a call (the same operations, so the same bits), for the paths
+    where a copy of its code inlined into the kernel costs more than the call: each inlined
+    copy adds ~10 s to the kernel's first compile (on a fresh install, before the first
+    measurement and the test suite). The quasi-static lever (one contact step per sample,
+    ~10 % slower this way) and the exact integrator's remainder sub-steps call it; the BDF2
+    sub-step loop, the default's costly path, inlines it."""
+    return _contact_mdr(s_eff, s_eff0, kk, adhesion, geo, cum, mat, vmat, vinv, e_eff, el,
+                        glob, scratch, state)
+
+
+@njit(cache=True)
 def _contact(s, k, c1, jeff, prony_a, prony_b, prony_c, prony_j, prony_x, state):
     """One sample of the tip-sample contact for surface height s (m above the free tip).
 
@@ -651,9 +664,9 @@ def _exact_sample(n, noise, sc, beam, ex_tab, ex_kc, ex_pz, ex_out, pend, u_prev
                     f_j, h_j, c_j = 0.0, 0.0, False
                 elif mdr:
                     if s_eff > 0.0 or state[S_CONTACT] != 0.0:
-                        f_j, h_j, c_j = _contact_mdr(s_eff + adhesion * cc, s_eff, kk, adhesion,
-                                                     mdr_g, mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
-                                                     mdr_eeff, mdr_el, mdr_glob, mdr_scratch, state)
+                        f_j, h_j, c_j = _contact_mdr_call(
+                            s_eff + adhesion * cc, s_eff, kk, adhesion, mdr_g, mdr_gcum, mdr_mat,
+                            mdr_v, mdr_vinv, mdr_eeff, mdr_el, mdr_glob, mdr_scratch, state)
                     else:
                         mdr_idle(mdr_mat, mdr_glob)
                         state[S_FORCE] = 0.0
@@ -924,9 +937,10 @@ def _step_general(ao, noise, sc, hyst_r, hyst_w, mode_phi, mode_gamma, mode_weig
         if not oscillator:
             s = state[S_STAGE_Z] + height + state[S_Z_DRIFT] + z  # surface above the free tip
             if mdr:
-                force, h, contact = _contact_mdr(s + adh_shift_qs, s, k, adhesion, mdr_g,
-                                                 mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
-                                                 mdr_eeff, mdr_el, mdr_glob, mdr_scratch, state)
+                force, h, contact = _contact_mdr_call(s + adh_shift_qs, s, k, adhesion, mdr_g,
+                                                      mdr_gcum, mdr_mat, mdr_v, mdr_vinv,
+                                                      mdr_eeff, mdr_el, mdr_glob, mdr_scratch,
+                                                      state)
             elif adhesion == 0.0 and shape == 0:
                 force, h, contact = _contact(s, k, c1, jeff, prony_a, prony_b, prony_c,
                                              prony_j, prony_x, state)
