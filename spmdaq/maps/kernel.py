@@ -9,8 +9,9 @@ stage by stage for all its pixels, and shares or batches what a chunk has in com
 - once per chunk: the reference site's contact point, the calibration chain (the same for
   every pixel);
 - batched over the chunk: the adhesion regime's stiffness correction of every spectrum
-  (the single point's costliest step on an adhesive sample, ~60 ms per spectrum, three
-  spectra per pixel): the work-of-adhesion fixed points of all pixels' contact moduli run
+  (three spectra per pixel; it was the single point's costliest step on an adhesive sample,
+  ~60 ms per spectrum, until chi(lambda) came from a table): the work-of-adhesion fixed
+  points of all pixels' contact moduli run
   in lock-step, their Maugis-Dugdale pull-off coefficients read from the table for all of
   them at once (`spmdaq.contact.adhesion.pull_off_coefficients`, which the single point's
   `pull_off_coefficient` reads one at a time);
