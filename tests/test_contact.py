@@ -389,7 +389,7 @@ def test_pull_off_table_holds_the_minimisation_to_its_stated_accuracy():
     assert np.max(np.abs(got - want)) < 2e-9
     # between the nodes, not on them (where the interpolation is the node's value)
     nodes = A.pull_off_grid()
-    assert np.min(np.abs((x[:, None] - nodes[None, :]))) > 1e-6
+    assert np.min(np.abs(x[:, None] - nodes[None, :])) > 1e-6
     with np.load(A.PULL_OFF_TABLE) as z:
         stored, slope = z["chi"], z["dchi_dlog10"]
     for k in (0, 150, 420, 560, 700, nodes.size - 1):

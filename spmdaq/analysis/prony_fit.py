@@ -227,13 +227,14 @@ def fit_prony(
         ji = np.asarray(start.Ji, dtype=float)
         if ji.shape != (n,) or np.shape(start.tau_i) != (n,):
             raise ValueError(f"start has {ji.size} terms, the fit {n}")
-        starts.append(np.concatenate([[start.J0], ji, np.log(start.tau_i)])
-                      / np.concatenate([np.full(n + 1, problem.scale), np.ones(n)]))
-    for sign in (-1.0, 1.0) if start is None else ():
-        x, _ = problem.nnls(np.exp(log_grid), sign)
-        log_tau = _reduce(problem, log_grid, x[1:], n, sign, log_bounds)
-        amplitudes, _ = problem.nnls(np.exp(log_tau), sign)
-        starts.append(np.concatenate([[amplitudes[0]], sign * amplitudes[1:], log_tau]))
+        starts.append(np.concatenate([[start.J0 / problem.scale], ji / problem.scale,
+                                      np.log(start.tau_i)]))
+    else:
+        for sign in (-1.0, 1.0):
+            x, _ = problem.nnls(np.exp(log_grid), sign)
+            log_tau = _reduce(problem, log_grid, x[1:], n, sign, log_bounds)
+            amplitudes, _ = problem.nnls(np.exp(log_tau), sign)
+            starts.append(np.concatenate([[amplitudes[0]], sign * amplitudes[1:], log_tau]))
 
     lower = np.concatenate([np.full(n + 1, -np.inf), np.full(n, log_bounds[0])])
     upper = np.concatenate([np.full(n + 1, np.inf), np.full(n, log_bounds[1])])
