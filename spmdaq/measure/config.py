@@ -70,7 +70,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "step_site": "step_standard",
         "step_offset": 2e-6,  # m
         "step_height": 100.0e-9,  # m, certified step height
-        "step_height_std": 0.5e-9,  # m, its standard uncertainty (the certificate)
+        # the certificate's standard uncertainty: a certificate's "100.0 +/- 0.5 nm" is an
+        # expanded uncertainty U = k u (k = 2, ~95 %; JCGM 100:2008 7.2.2-7.2.4), so u = U / 2
+        "step_height_std": 0.25e-9,  # m
         # the force curves on the two terraces: their own retract, so that the retracted tip
         # clears the step however short the measurement's (e.g. a map's) force curves are
         "step_retract_volts": 4.0,  # V
@@ -81,7 +83,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "tip_site": "ref_elastomer",
         "tip_loads": [10e-9, 40e-9, 120e-9],  # m of deflection: maximum loads of the curves
         "reference_modulus": 2.5e6,  # Pa, certified Young's modulus
-        "reference_modulus_rel_std": 0.02,  # its relative standard uncertainty
+        "reference_modulus_rel_std": 0.01,  # relative standard uncertainty (certificate 2 %, k = 2)
         "reference_poisson": 0.5,
         # the tip calibration's own force curves (a map's short pixel curves would not free
         # the tip from the elastomer): first retract, its duration, overshoot and dwell
