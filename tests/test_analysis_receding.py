@@ -133,3 +133,53 @@ def test_bias_of_the_creep_form_estimator_on_a_broadband_drive():
     pc = creep_form_force(h[L:], FS, SEED_PDMS, NU, g)
     _, jc = estimate(pc, h[L:])
     assert np.median(np.abs(jc / truth - 1)) < 2e-3
+
+
+def _elements_by_python(h, g, scale, q0, a, beta, c, j_eff, clamp):
+    """The elements' recursion (`spmdaq.analysis.receding` module docstring) as plain
+    Python floats, written independently of the compiled kernel."""
+    q = [float(v) for v in q0]
+    eta = [[0.0] * len(a) for _ in g]
+    out = []
+    for ht in h:
+        total = 0.0
+        for j, gj in enumerate(g):
+            mem = 0.0
+            for i in range(len(a)):
+                mem += c[i] * (beta[i] * q[j] - a[i] * eta[j][i])
+            qn = (ht - gj - mem) / j_eff
+            if clamp and qn < 0.0:
+                qn = 0.0
+            for i in range(len(a)):
+                eta[j][i] = a[i] * eta[j][i] + beta[i] * (qn - q[j])
+            q[j] = qn
+            total += qn
+        out.append(scale * total)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("clamp", [True, False])
+def test_compiled_elements_are_the_recursion_to_the_bit(clamp):
+    from spmdaq.analysis._mdr_jit import mdr
+
+    rng = np.random.default_rng(11)
+    h = 30e-9 + np.cumsum(rng.standard_normal(400)) * 2e-9  # recedes and re-touches
+    g = np.sort(rng.uniform(0.0, 45e-9, 7))
+    tau = np.array([2.4e-2, 3.1e-3, 5.0e-4, 5.1e-5])
+    a = np.exp(-1 / FS / tau)
+    beta = tau * (1 - a) * FS
+    c = np.array([1.9e-6, 1.5e-6, 1.5e-6, 2.4e-6]) * (1 - NU**2)
+    j_eff = 1.62e-6 * (1 - NU**2) + float(np.sum(c * (1 - beta)))
+    q0 = np.clip(h[0] - g, 0, None) / 9.11e-6
+    got = mdr(h, g, 2 * 3e-9, q0, a, beta, c, j_eff, clamp=clamp)
+    ref = _elements_by_python(h, g, 2 * 3e-9, q0, a, beta, c, j_eff, clamp)
+    assert np.array_equal(got, ref)  # the same IEEE operations in the same order
+    if clamp:  # the case separates: some elements leave (and come back)
+        assert not np.array_equal(got, mdr(h, g, 6e-9, q0, a, beta, c, j_eff, clamp=False))
+    nan = h.copy()
+    nan[50] = np.nan
+    assert np.isnan(mdr(nan, g, 1.0, q0, a, beta, c, j_eff, clamp=clamp)[50:]).all()
+    with pytest.raises(ValueError, match="q0 must match g"):
+        mdr(h, g, 1.0, q0[:-1], a, beta, c, j_eff)
+    with pytest.raises(ValueError, match="one-dimensional"):
+        mdr(h[None, :], g, 1.0, q0, a, beta, c, j_eff)

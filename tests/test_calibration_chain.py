@@ -77,7 +77,8 @@ def test_zsensor_scale_from_the_step_standard(chain):
     assert attrs["z_sensor_nm_per_volt"] * step / 100e-9 == pytest.approx(true, rel=2e-3)
     _check(attrs["z_sensor_nm_per_volt"], cfg["calibration"]["z_sensor_nm_per_volt"], true,
            3 * attrs["z_sensor_rel_std"], "z sensor")
-    assert attrs["z_sensor_certificate_rel_std"] == pytest.approx(0.5e-9 / 100e-9)
+    # the certificate 100.0 +/- 0.5 nm (expanded, k = 2): u = 0.25 nm
+    assert attrs["z_sensor_certificate_rel_std"] == pytest.approx(0.25e-9 / 100e-9)
 
 
 def test_deflection_sensitivity_follows_the_calibrated_z(chain):

@@ -144,6 +144,26 @@ def test_reader_is_read_only_and_works_as_context_manager(tmp_path):
         rec.write_attrs("capture/pdms", {"x": 1})
 
 
+def test_group_attributes_alone_match_the_full_read(tmp_path):
+    path = tmp_path / "run.h5"
+    rec = make(path)
+    rec.write_arrays("calibration/thermal", {"deflection": np.arange(50_000.0)},
+                     units={"deflection": "V"})
+    rec.write_attrs("calibration/thermal", {"resonance_hz": 9876.5, "quality_factor": 19.5,
+                                            "model": "beam"})
+    rec.complete_step("thermal")
+    rec.close()
+    with open_record(path) as r:
+        full = r["calibration/thermal"]
+        assert r.attrs("calibration/thermal") == full.attrs
+        assert r.attrs("calibration/thermal")["resonance_hz"] == 9876.5
+        assert "deflection" in full
+        with pytest.raises(KeyError, match="calibration/tip"):
+            r.attrs("calibration/tip")
+        with pytest.raises(KeyError):
+            r.attrs("calibration/thermal/deflection")  # a dataset, not a group
+
+
 def test_doc_example_reads_a_record_with_plain_h5py(tmp_path):
     path = tmp_path / "run.h5"
     with make(path) as rec:

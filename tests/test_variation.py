@@ -65,10 +65,11 @@ def test_draws_have_the_configured_relative_widths():
         f = np.array(factors[name])
         assert np.std(f, ddof=1) == pytest.approx(width, rel=tol), name
         assert abs(np.mean(f) - 1) < 4 * width / np.sqrt(n), name
-    # the certificates: 100.0 +/- 0.5 nm and 2.5 MPa +/- 2 %
-    assert np.std(steps, ddof=1) == pytest.approx(0.5e-9, rel=tol)
-    assert abs(np.mean(steps) - 100e-9) < 4 * 0.5e-9 / np.sqrt(n)
-    assert np.std(np.array(moduli) / 2.5e6, ddof=1) == pytest.approx(0.02, rel=tol)
+    # the certificates 100.0 +/- 0.5 nm and 2.5 MPa +/- 2 % are expanded (k = 2): the
+    # standards scatter by half of that
+    assert np.std(steps, ddof=1) == pytest.approx(0.25e-9, rel=tol)
+    assert abs(np.mean(steps) - 100e-9) < 4 * 0.25e-9 / np.sqrt(n)
+    assert np.std(np.array(moduli) / 2.5e6, ddof=1) == pytest.approx(0.01, rel=tol)
     # independent streams: the tip radius and k draws are uncorrelated
     r = np.corrcoef(factors["tip_radius"], factors["spring_constant"])[0, 1]
     assert abs(r) < 4 / np.sqrt(n)

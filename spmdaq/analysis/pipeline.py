@@ -116,9 +116,9 @@ def inputs_from_record(reader, cfg: dict | None = None) -> PointInputs:
     """Inputs from a stored run record (`spmdaq.record.open_record`); `cfg` overrides the
     record's measurement config (e.g. other [analysis] settings)."""
     cfg = cfg or reader.config["measurement"]
-    calib = reader["calibration"].attrs
+    calib = reader.attrs("calibration")
     cfg = calibrated_config(cfg, calib)  # calibrated z scale and tip (spmdaq.calibration.chain)
-    thermal = reader["calibration/thermal"].attrs if "calibration/thermal" in reader else {}
+    thermal = reader.attrs("calibration/thermal") if "calibration/thermal" in reader else {}
     invols = float(calib["invols_nm_per_volt"]) * 1e-9
     zscale = cfg["calibration"]["z_sensor_nm_per_volt"] * 1e-9
     sites, lay = {}, None

@@ -27,7 +27,8 @@ unilateral contact:
   and the measured J*(w) is divided by it (`receding_bias`). First order in the material's
   error: b depends on the material only through its dispersion.
 
-SI units (m, N, s, 1/Pa). The elementwise loop is numba-compiled; the elements that never
+SI units (m, N, s, 1/Pa). The elementwise loop is machine code (`spmdaq.analysis._mdr_jit`,
+LLVM through llvmlite, compiled once per process in ~0.02 s); the elements that never
 separate share one trajectory (`ting_force`), so only the outer ring runs it (a 600 000-sample
 record with 96 elements and four Prony terms: ~0.1 s, against ~0.3-0.8 s for all of them).
 """
@@ -37,9 +38,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from spmdaq.analysis._mdr_jit import mdr
 from spmdaq.analysis.prony import PronySeries
 
 __all__ = ["ELEMENTS", "creep_form_force", "equivalent_profile", "receding_bias", "ting_force"]
@@ -66,48 +67,19 @@ def equivalent_profile(geometry: Callable[[NDArray], NDArray], h_max: float,
     return dx, np.interp(x, a, hh)
 
 
-@njit(cache=True)
-def _mdr(h, g, dx, q0, a, beta, c, j_eff):  # pragma: no cover - compiled
-    n_t, n_e, n_p = h.size, g.size, a.size
-    force = np.empty(n_t)
-    q = q0.copy()
-    eta = np.zeros((n_e, n_p))
-    for t in range(n_t):
-        total = 0.0
-        for j in range(n_e):
-            mem = 0.0
-            for i in range(n_p):
-                mem += c[i] * (beta[i] * q[j] - a[i] * eta[j, i])
-            qn = (h[t] - g[j] - mem) / j_eff
-            if qn < 0.0:
-                qn = 0.0
-            for i in range(n_p):
-                eta[j, i] = a[i] * eta[j, i] + beta[i] * (qn - q[j])
-            q[j] = qn
-            total += qn
-        force[t] = 2.0 * dx * total
-    return force
+def _mdr(h: NDArray, g: NDArray, dx: float, q0: NDArray, a: NDArray, beta: NDArray,
+         c: NDArray, j_eff: float) -> NDArray:
+    """P(t) (N) of the elements at g (m) starting from the line forces q0 (N/m), each through
+    the unilateral recursion (module docstring)."""
+    return mdr(h, g, 2.0 * dx, q0, a, beta, c, j_eff, clamp=True)
 
 
-@njit(cache=True)
-def _mdr_common(h, a, beta, c, j_eff):  # pragma: no cover - compiled
-    # the line-force increment r(t) = q_j(t) - q_j(0) every element shares while it stays in
-    # contact: _mdr's recursion for q - q0, which does not depend on g_j (module docstring)
-    n_t, n_p = h.size, a.size
-    r = np.empty(n_t)
-    q = 0.0
-    eta = np.zeros(n_p)
-    h0 = h[0]
-    for t in range(n_t):
-        mem = 0.0
-        for i in range(n_p):
-            mem += c[i] * (beta[i] * q - a[i] * eta[i])
-        qn = (h[t] - h0 - mem) / j_eff
-        for i in range(n_p):
-            eta[i] = a[i] * eta[i] + beta[i] * (qn - q)
-        q = qn
-        r[t] = qn
-    return r
+def _mdr_common(h: NDArray, a: NDArray, beta: NDArray, c: NDArray, j_eff: float) -> NDArray:
+    """The line-force increment r(t) = q_j(t) - q_j(0) (N/m) every element shares while it
+    stays in contact: the recursion for q - q0, which does not depend on g_j (module
+    docstring), i.e. one element at g = h(0) from q = 0, never cut."""
+    h = np.ascontiguousarray(h, dtype=float)
+    return mdr(h, h[:1], 1.0, np.zeros(1), a, beta, c, j_eff, clamp=False)
 
 
 #: An element joins the always-in-contact core when its line force stays above this share

@@ -1035,6 +1035,14 @@ class RecordReader:
                     out[name] = ds[()]
         return out
 
+    def attrs(self, group: str) -> dict[str, Any]:
+        """The attributes of `group` alone, without reading its datasets (a thermal
+        calibration's group holds a 1.5 M-sample trace its attributes summarise)."""
+        with self._open() as f:
+            if group not in f or not isinstance(f[group], h5py.Group):
+                raise KeyError(f"no group {group!r} in run record {self._path}")
+            return _attrs_out(f[group].attrs)
+
     def json(self, group: str, name: str) -> Any:
         with self._open() as f:
             key = f"{group}/{name}"

@@ -7,9 +7,9 @@ so both are the same command line (`python -m spmdaq analyze RECORD --json FILE`
 process each: imports, the record's read, the analysis). Runs alternate (baseline, current)
 `--repeat` times; the best wall time of each is reported (the machine is shared), with the
 process CPU time (user + sys, of the child) next to it, their ratio, the import floor (a
-process that only imports what the command needs, numba's cached kernels loaded), and how far the
-current results lie from the baseline's (max relative difference of J(t), J(t)'s std, the
-moduli, Prony J0; the acceptance is < 0.1 %).
+process that only imports what the command needs and compiles the receding contact's
+kernel), and how far the current results lie from the baseline's (max relative difference
+of J(t), J(t)'s std, the moduli, Prony J0; the acceptance is < 0.1 %).
 
     python tools/bench/analyze.py [RECORD] [--repeat 3] [--baseline-ref REF]
                                   [--results-ref REF]
@@ -71,7 +71,8 @@ def run_analyze(record: Path, out: Path, pythonpath: Path | None) -> tuple[float
 
 
 #: What `spmdaq analyze RECORD` imports and loads before any analysis (the CLI, the
-#: analysis and record modules, scipy.optimize through them, numba and its cached kernels).
+#: analysis and record modules, scipy.optimize through them, the receding contact's kernel:
+#: llvmlite since 2026-12-25, numba's cached kernel before).
 FLOOR = """
 import numpy as np
 import spmdaq.cli
@@ -130,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         record = args.record or make_record(tmp)
         (tmp / "baseline").mkdir()
         base = export_baseline(args.baseline_ref, tmp / "baseline")
-        # one untimed run each: numba's on-disk cache of each tree, the OS file cache
+        # one untimed run each: the on-disk caches of each tree (.pyc, numba), the OS file cache
         run_analyze(record, tmp / "old.json", base)
         run_analyze(record, tmp / "new.json", None)
         walls: dict[str, list[tuple[float, float]]] = {"baseline": [], "current": []}
@@ -152,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  current:            {best['current'][0]:7.2f} s wall "
           f"{best['current'][1]:7.2f} s CPU")
     print(f"  of which imports:   {best['floor'][0]:7.2f} s wall {best['floor'][1]:7.2f} s CPU"
-          " (a process that only imports the CLI, the analysis and numba's kernels)")
+          " (a process that only imports the CLI and the analysis, and compiles its kernel)")
     print(f"  ratio baseline / current: {best['baseline'][0] / best['current'][0]:.1f}x wall, "
           f"{best['baseline'][1] / best['current'][1]:.1f}x CPU")
     ref = args.results_ref or args.baseline_ref

@@ -97,7 +97,7 @@ def load() -> str:
 
 
 def _warm(record: str) -> None:
-    """One pixel on a worker before it is timed: its imports, numba's compiled cache."""
+    """One pixel on a worker before it is timed: its imports, its compiled kernels."""
     from spmdaq.maps.analysis import analyze_stored_pixels, map_context
 
     with MapReader(record) as r:
@@ -122,7 +122,7 @@ def cpu_per_pixel(record: str, n: int) -> tuple[int, float, float, float]:
         ok = np.flatnonzero(r.done_mask())
         ks = ok if not n or n >= ok.size else ok[np.linspace(0, ok.size - 1, n).astype(int)]
         ks = [int(k) for k in ks]
-        analyze_stored_pixels(r, ks[:1], ctx)  # imports, numba's cache
+        analyze_stored_pixels(r, ks[:1], ctx)  # imports, the compiled kernels
         analyze_stored_pixels(r, ks[:1], ctx, batched=False)
         t0 = time.process_time()
         kernel = [x for i in range(0, len(ks), r.grid.nx)
