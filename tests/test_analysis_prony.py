@@ -369,3 +369,40 @@ def test_bic_never_chooses_cancelling_terms():
     assert m.candidates["prony_6"] < m.bic  # a lower BIC was passed over
     assert 1 / (m.params["J0"] + ji.sum()) == pytest.approx(617.3e3, rel=0.12)
     assert 1 / m.params["J0"] == pytest.approx(109.8e3, rel=0.05)
+
+
+def test_the_refit_after_the_receding_correction_never_keeps_cancelling_terms():
+    """Fleet unit 3 (tests/data/prony_refit_case.json): the corrected spectrum and the first
+    fit's 6-term series (two terms at ~50 us). Warm-started from it, the refit splits that
+    pair into +/- 1.3e-5 1/Pa terms that cancel in the band and put 1/J(0) 7.5 % below the
+    unit's truth; `refit_model` sees the cancellation and searches again, and its moduli
+    meet the unit's own table (the twin's truth stored with the case)."""
+    import json
+    from pathlib import Path
+
+    from spmdaq.analysis.models import fit_model, identifiable, refit_model
+
+    d = json.loads((Path(__file__).parent / "data" / "prony_refit_case.json").read_text())
+    f, w = np.array(d["f"]), np.array(d["w"])
+    J = np.array(d["J_real"]) + 1j * np.array(d["J_imag"])
+    prev = PronySeries(d["previous"]["J0"], np.array(d["previous"]["Ji"]),
+                       np.array(d["previous"]["tau_i"]))
+    truth = PronySeries(d["truth"]["J0"], np.array(d["truth"]["Ji"]),
+                        np.array(d["truth"]["tau_i"]))
+    e0, e_inf = 1 / (truth.J0 + truth.Ji.sum()), 1 / truth.J0
+
+    def moduli(m):
+        return 1 / (m.params["J0"] + sum(m.params["Ji"])), 1 / m.params["J0"]
+
+    _, warm = fit_model(f, J, w, model=d["model"], prony_terms=prev.Ji.size, prony_start=prev)
+    assert not identifiable(warm)  # the case is what it says: the warm refit alone misses
+    assert moduli(warm)[0] < 0.95 * e0
+
+    chosen, prony = refit_model(f, J, w, model=d["model"], prony_terms=0, start=prev)
+    assert identifiable(prony)
+    inst, relaxed = moduli(prony)
+    assert inst == pytest.approx(e0, rel=0.02)
+    assert relaxed == pytest.approx(e_inf, rel=0.02)
+    # a fixed term count is the operator's: kept as refitted
+    _, forced = refit_model(f, J, w, model=d["model"], prony_terms=6, start=prev)
+    assert not identifiable(forced)

@@ -32,7 +32,8 @@ from spmdaq.analysis.prony import PronySeries
 from spmdaq.analysis.prony_fit import PronyFit, fit_prony
 from spmdaq.contact.materials import kww_realisation
 
-__all__ = ["MAX_TERMS", "MODEL_KINDS", "ModelFit", "fit_kww", "fit_model", "fit_prony_model"]
+__all__ = ["MAX_TERMS", "MODEL_KINDS", "ModelFit", "fit_kww", "fit_model", "fit_prony_model",
+           "refit_model"]
 
 MAX_TERMS = 8
 #: sum |Ji| / |sum Ji| above which a Prony fit's terms cancel (not identifiable). A creep
@@ -313,3 +314,17 @@ def fit_model(freq_hz: NDArray, J: NDArray, weights: NDArray, *, model: str = "a
         return kww, prony
     prony.candidates = cands
     return prony, prony
+
+
+def refit_model(freq_hz: NDArray, J: NDArray, weights: NDArray, *, model: str,
+                prony_terms: int, start: PronySeries) -> tuple[ModelFit, ModelFit]:
+    """(chosen model, best Prony fit) of a spectrum close to the one the Prony series
+    `start` was fitted to, e.g. after the receding-contact correction: warm-started from it
+    with its number of terms. Where that refit's terms cancel (`identifiable`: a
+    pair of terms that split apart extrapolates J(0) off) and the term count was the
+    search's (prony_terms = 0), the search runs again from cold, as `fit_model` would."""
+    chosen, prony = fit_model(freq_hz, J, weights, model=model, prony_terms=start.Ji.size,
+                              prony_start=start)
+    if prony_terms == 0 and not identifiable(prony):
+        chosen, prony = fit_model(freq_hz, J, weights, model=model)
+    return chosen, prony

@@ -33,7 +33,7 @@ from spmdaq.analysis.bands import log_bands
 from spmdaq.analysis.cantilever import CANTILEVER_MODELS, PIEZO_SIDES, ForceModel
 from spmdaq.analysis.indentation import indentation_from_captures
 from spmdaq.analysis.lee_radok import PeriodicCompliance
-from spmdaq.analysis.models import MODEL_KINDS, ModelFit, fit_model
+from spmdaq.analysis.models import MODEL_KINDS, ModelFit, fit_model, refit_model
 from spmdaq.analysis.prony_fit import coherence_weights
 from spmdaq.analysis.uncertainty import (
     THERMAL_K_SYSTEMATIC,
@@ -585,9 +585,9 @@ def _analyze(sample: SiteData, reference: SiteData, layout: CaptureLayout,
         spec = replace(spec, J=spec.J / b)
         f_fit, j_fit, w_fit2 = log_bands(spec.freq_hz, spec.J, weights)
         w_fit = w_fit2 if np.all(np.isfinite(w_fit2)) and np.any(w_fit2 > 0) else w_fit
-        chosen, prony = fit_model(f_fit, j_fit, w_fit, model=chosen.kind,
-                                  prony_terms=prony.prony.series.Ji.size,
-                                  prony_start=prony.prony.series)
+        chosen, prony = refit_model(f_fit, j_fit, w_fit, model=chosen.kind,
+                                    prony_terms=st.prony_terms,
+                                    start=prony.prony.series)
         receding_type_b = {"receding_contact": RECEDING_CORRECTION_SHARE * float(
             np.sqrt(np.mean(np.abs(b - 1.0) ** 2)))}
     h_mean = float(ind.static_indentation)

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from spmdaq.analysis.bands import log_bands
-from spmdaq.analysis.models import fit_model
+from spmdaq.analysis.models import fit_model, refit_model
 from spmdaq.analysis.point import (
     ADHESION_GRID,
     RECEDING_CORRECTION_SHARE,
@@ -311,9 +311,9 @@ def _analyze_batch(samples, reference, lay, cal, st, t_grid, out, failed) -> Non
                 f_fit, j_fit, w_fit2 = log_bands(spec.freq_hz, spec.J, weights)
                 w_fit = w_fit2 if np.all(np.isfinite(w_fit2)) and np.any(w_fit2 > 0) \
                     else w_fit
-                chosen, prony = fit_model(f_fit, j_fit, w_fit, model=chosen.kind,
-                                          prony_terms=prony.prony.series.Ji.size,
-                                          prony_start=prony.prony.series)
+                chosen, prony = refit_model(f_fit, j_fit, w_fit, model=chosen.kind,
+                                            prony_terms=st.prony_terms,
+                                            start=prony.prony.series)
                 rec_b = {"receding_contact": RECEDING_CORRECTION_SHARE * float(
                     np.sqrt(np.mean(np.abs(bb - 1.0) ** 2)))}
             p.update(chosen=chosen, f_fit=f_fit, j_fit=j_fit, w_fit=w_fit,
