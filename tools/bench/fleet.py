@@ -60,9 +60,12 @@ def truth_of(rec: Path) -> dict:
 
     with open_record(rec) as reader:
         cfg = dict(reader.config["emulator"])
-    tr = variation.truth(cfg)["samples"]["pdms"]
+    full = variation.truth(cfg)
+    tr = full["samples"]["pdms"]
     return {"J0": float(tr["J0"]), "Ji": [float(x) for x in tr["Ji"]],
-            "tau_i": [float(x) for x in cfg["samples.pdms.tau_i"]]}
+            "tau_i": [float(x) for x in cfg["samples.pdms.tau_i"]],
+            "tip_radius": float(full["cantilever"]["tip_radius"]),
+            "tip_half_angle_deg": float(full["cantilever"]["tip_half_angle_deg"])}
 
 
 def creep(t, tr) -> np.ndarray:
@@ -90,6 +93,32 @@ def score(res: dict, tr: dict) -> dict:
                   "error": got / true - 1}
     out["shares"] = {q: {k: v for k, v in b[q]["shares"].items() if v and v > 0.02}
                      for q in b}
+    out["static_indentation"] = float(res["static_indentation"])
+    return out
+
+
+def prior_floor(row: dict, shape: str = "sphero_cone", radius: float = 57e-9,
+                angle: float = 35.0) -> dict:
+    """z = (result - truth) / std that an analysis exact in everything but the tip, which it
+    takes at its nominal (radius, angle), would reach with the tip-off row's stated relative
+    std: the small-signal law is f'(h) at the static indentation h0, so J reads
+    f'_nominal(h0) / f'_true(h0) times the truth and the moduli its inverse. What the fleet's
+    own tip draws allow the tip-off rms z to be, whatever the rest of the chain does."""
+    from spmdaq.contact.geometry import geometry_function
+
+    s, tr = row["tip_off"], row["truth"]
+    h0 = s["static_indentation"]
+    hh = h0 * np.array([1 - 1e-4, 1 + 1e-4])
+
+    def slope(r, a):
+        return float(np.diff(geometry_function(shape, tip_radius=r, tip_half_angle_deg=a)(hh))
+                     [0])
+
+    ratio = slope(radius, angle) / slope(tr["tip_radius"], tr["tip_half_angle_deg"])
+    out = {}
+    for q, _, _ in QUANTITIES:
+        m = ratio if q == "J_1ms" else 1 / ratio
+        out[q] = (m - 1) / (s[q]["std"] / s[q]["result"]) / m
     return out
 
 
@@ -234,6 +263,14 @@ def print_tables(rows: list[dict], summaries: dict) -> None:
             print(f"\n{m['n']} units: max J(t) error {m['J_max_error']:.2%}; "
                   + "; ".join(f"{lab}: max |error| {m[q]['max_abs_error']:.2%}, rms z "
                               f"{m[q]['rms_z']:.2f}" for q, lab, _ in QUANTITIES))
+        if way == "tip_off" and m.get("n"):
+            f = summaries["tip_prior_floor"]
+            print("\nThe tip draws' own floor (`prior_floor`: an analysis exact but for the "
+                  "nominal tip, with these stds): per unit z "
+                  + ", ".join(f"{lab} [" + " ".join(f"{z:+.1f}" for z in f[q]["z"]) + "]"
+                              for q, lab, _ in QUANTITIES)
+                  + "; rms z " + ", ".join(f"{lab} {f[q]['rms_z']:.2f}"
+                                           for q, lab, _ in QUANTITIES))
 
 
 def main() -> int:
@@ -276,6 +313,13 @@ def report(rows: list[dict], out: Path) -> int:
         if "error" in r:
             print(f"unit {r['seed']}: {r['error']}", file=sys.stderr)
     summaries = {w: summary(rows, w) for w in ("calibrated", "tip_off", "seed_way")}
+    floors = [prior_floor(r) for r in rows if "error" not in r.get("tip_off", {"error": 1})
+              and "tip_radius" in r.get("truth", {})]
+    if floors:
+        summaries["tip_prior_floor"] = {
+            q: {"z": [f[q] for f in floors],
+                "rms_z": float(np.sqrt(np.mean([f[q] ** 2 for f in floors])))}
+            for q, _, _ in QUANTITIES}
     print_tables(rows, summaries)
     out.mkdir(parents=True, exist_ok=True)
     (out / "fleet.json").write_text(json.dumps({"rows": rows, "summary": summaries},
