@@ -3,7 +3,8 @@ process by LLVM through llvmlite (numba's own backend) from the IR below.
 
 Why not numba: its import, its target registries and the load of a cached kernel cost
 `spmdaq analyze` about 1 s before the ~0.1 s the loop takes; llvmlite alone loads in ~0.05 s
-and compiles this module in ~0.02 s. The IR performs the recursion's floating-point
+and compiles this module in ~0.04 s (0.01 s without the IR passes,
+which make the loop ~15 % faster). The IR performs the recursion's floating-point
 operations in the order the module docstring of `receding` writes them, with no fast-math
 flags (no reassociation, no fused multiply-add), so the result is what an IEEE-754 double
 evaluation of that loop gives, to the bit (`tests/test_analysis_receding.py` holds it against
@@ -140,9 +141,13 @@ def _kernel():
                 opt=2)
             module = llvm.parse_assembly(_IR)
             module.verify()
-            tuning = llvm.create_pipeline_tuning_options(speed_level=2)
-            builder = llvm.create_pass_builder(machine, tuning)
-            builder.getModulePassManager().run(module, builder)
+            try:  # the new pass manager (llvmlite >= 0.44); the result is the same without
+                tuning = llvm.create_pipeline_tuning_options(speed_level=2)
+                builder = llvm.create_pass_builder(machine, tuning)
+            except AttributeError:  # pragma: no cover - an llvmlite without it: ~15 % slower
+                builder = None
+            if builder is not None:
+                builder.getModulePassManager().run(module, builder)
             engine = llvm.create_mcjit_compiler(module, machine)
             engine.finalize_object()
             fn = _SIGNATURE(engine.get_function_address("mdr"))
