@@ -3,12 +3,12 @@ process by LLVM through llvmlite (numba's own backend) from the IR below.
 
 Why not numba: its import, its target registries and the load of a cached kernel cost
 `spmdaq analyze` about 1 s before the ~0.1 s the loop takes; llvmlite alone loads in ~0.05 s
-and compiles this module in ~0.04 s (0.01 s without the IR passes,
-which make the loop ~15 % faster). The IR performs the recursion's floating-point
-operations in the order the module docstring of `receding` writes them, with no fast-math
-flags (no reassociation, no fused multiply-add), so the result is what an IEEE-754 double
-evaluation of that loop gives, to the bit (`tests/test_analysis_receding.py` holds it against
-a plain Python loop).
+and compiles this module in ~0.05 s (0.01 s without the IR passes, which make the loop
+15-25 % faster: as fast as numba's on a map pixel). The IR performs the recursion's
+floating-point operations in the order the module docstring of `receding` writes them, with
+no fast-math flags (no reassociation, no fused multiply-add), so the result is what an
+IEEE-754 double evaluation of that loop gives, to the bit (`tests/test_analysis_receding.py`
+holds it against a plain Python loop).
 """
 
 from __future__ import annotations
@@ -138,11 +138,15 @@ def _kernel():
             target = llvm.Target.from_default_triple()
             machine = target.create_target_machine(
                 cpu=llvm.get_host_cpu_name(), features=llvm.get_host_cpu_features().flatten(),
-                opt=2)
+                opt=3)
             module = llvm.parse_assembly(_IR)
             module.verify()
             try:  # the new pass manager (llvmlite >= 0.44); the result is the same without
-                tuning = llvm.create_pipeline_tuning_options(speed_level=2)
+                tuning = llvm.create_pipeline_tuning_options(speed_level=3)
+                # the element-wise updates vectorise; the reductions (mem, the force's sum)
+                # do not: without fast-math LLVM keeps their order
+                tuning.loop_vectorization = True
+                tuning.slp_vectorization = True
                 builder = llvm.create_pass_builder(machine, tuning)
             except AttributeError:  # pragma: no cover - an llvmlite without it: ~15 % slower
                 builder = None

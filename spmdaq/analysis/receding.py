@@ -28,7 +28,7 @@ unilateral contact:
   error: b depends on the material only through its dispersion.
 
 SI units (m, N, s, 1/Pa). The elementwise loop is machine code (`spmdaq.analysis._mdr_jit`,
-LLVM through llvmlite, compiled once per process in ~0.04 s); the elements that never
+LLVM through llvmlite, compiled once per process in ~0.05 s); the elements that never
 separate share one trajectory (`ting_force`), so only the outer ring runs it (a 600 000-sample
 record with 96 elements and four Prony terms: ~0.1 s, against ~0.3-0.8 s for all of them).
 """
