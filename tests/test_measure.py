@@ -54,7 +54,7 @@ def check_material(result: dict, j0: float, ji: list, tau: list, tol: float) -> 
     "issue 21 (open): on the as-built default bench of issue 20 (beam lever, sphero-cone, "
     "receding contact, JKR-DMT, creep, drift, a drawn unit) MIIC ends at its iteration limit, "
     "levelled off at 1.4-1.7x its noise floor (measured 2026-12-25: 1.47 % against a 1.02 % "
-    "floor; J(t) itself 2.7 % off, within the 3 %); strict: this fails the suite once the "
+    "floor; J(t) itself 1.8 % off, within the 3 %); strict: this fails the suite once the "
     "chain meets the seed again"))
 def test_default_measurement_meets_the_seed(tmp_path):
     r = run_measure(tmp_path)
