@@ -9,14 +9,20 @@ calibration switched off (nominal radius and half angle with their priors, the r
 chain as calibrated) and (b) the seed's way (massless lever, paraboloid, nominal z scale and
 radius, no calibration beyond k and invols), for docs/reproduction.md.
 
-    python tools/bench/fleet.py [--n 12] [--first 1] [--jobs 2] [--out DIR] [--keep DIR]
+    python tools/bench/fleet.py [--n 24] [--first 1] [--jobs 2] [--out DIR] [--keep DIR]
                                 [--unit-toml FILE]
     python tools/bench/fleet.py --reanalyse --keep DIR   # the kept records, current analysis
     python tools/bench/fleet.py --collect --keep DIR     # the tables from the kept rows
 
 Writes DIR/fleet.json and prints markdown tables (docs/analysis.md quotes them). About
-3 minutes of one core per instrument for the measurement and ~1 minute for the re-analyses;
---jobs processes in parallel (BLAS pinned to one thread each).
+2-3 minutes of one core per instrument for the measurement and ~1 minute for the
+re-analyses; --jobs processes in parallel (BLAS pinned to one thread each).
+
+The default fleet is 24 units (seeds 1..24), the issue's twelve and twelve more: the rms of
+z over N honest units scatters by about 1/sqrt(2 N) (0.20 for 12, 0.14 for 24), and the tip
+prior's z are not normal (the contact law is nonlinear in R), so one -3 sigma radius among
+twelve moves the tip-off rms by ~0.4 on its own. Every table also prints the first 12 units'
+summary line, so `--n 12` and the default can be compared on the same rows.
 """
 
 from __future__ import annotations
@@ -46,6 +52,9 @@ TIP_KEYS = ("tip_radius_fit_rel_std", "tip_half_angle_fit_rel_std",
 #: the measurement: the unit is measured again, up to MEASURE_ATTEMPTS times.
 TRANSIENT = ("no reply to Hello", "did not complete", "within 30 s")
 MEASURE_ATTEMPTS = 3
+WAYS = ("calibrated", "tip_off", "seed_way")
+#: the issue's fleet (`variation.seed` 1..12): its summary is printed on its own too
+ISSUE_SEEDS = 12
 #: the operator's choice for the fleet: tip curves reaching the PDMS working depth (~80 nm; the
 #: default 1 V stops at the cap: docs/analysis.md, "The fleet")
 HOST_TOML = "[calibration]\ntip_overshoot_volts = 6.0\n"
@@ -235,6 +244,12 @@ def summary(rows: list[dict], way: str) -> dict:
     return out
 
 
+def summary_line(m: dict, label: str) -> str:
+    return (f"{label}: max J(t) error {m['J_max_error']:.2%}; "
+            + "; ".join(f"{lab}: max |error| {m[q]['max_abs_error']:.2%}, rms z "
+                        f"{m[q]['rms_z']:.2f}" for q, lab, _ in QUANTITIES))
+
+
 def print_tables(rows: list[dict], summaries: dict) -> None:
     for way, title in (("calibrated", "all calibrations"),
                        ("tip_off", "tip calibration off (nominal radius, 15 % prior)"),
@@ -260,9 +275,10 @@ def print_tables(rows: list[dict], summaries: dict) -> None:
             print(f"| {r['seed']} | " + " | ".join(cells) + f" | {s['J_max_error']:.2%} |")
         m = summaries[way]
         if m.get("n"):
-            print(f"\n{m['n']} units: max J(t) error {m['J_max_error']:.2%}; "
-                  + "; ".join(f"{lab}: max |error| {m[q]['max_abs_error']:.2%}, rms z "
-                              f"{m[q]['rms_z']:.2f}" for q, lab, _ in QUANTITIES))
+            print("\n" + summary_line(m, f"{m['n']} units"))
+        f12 = summaries.get("first_12", {}).get(way, {})
+        if f12.get("n"):
+            print("\n" + summary_line(f12, f"The first {f12['n']} of them (seeds 1..12)"))
         if way == "tip_off" and m.get("n"):
             f = summaries["tip_prior_floor"]
             print("\nThe tip draws' own floor (`prior_floor`: an analysis exact but for the "
@@ -275,7 +291,7 @@ def print_tables(rows: list[dict], summaries: dict) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=12, help="instruments (default 12)")
+    ap.add_argument("--n", type=int, default=24, help="instruments (default 24)")
     ap.add_argument("--first", type=int, default=1, help="first variation.seed")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes")
     ap.add_argument("--out", default=str(ROOT / "docs" / "figures"))
@@ -312,7 +328,10 @@ def report(rows: list[dict], out: Path) -> int:
     for r in rows:
         if "error" in r:
             print(f"unit {r['seed']}: {r['error']}", file=sys.stderr)
-    summaries = {w: summary(rows, w) for w in ("calibrated", "tip_off", "seed_way")}
+    summaries = {w: summary(rows, w) for w in WAYS}
+    first = [r for r in rows if r["seed"] <= ISSUE_SEEDS]
+    if ISSUE_SEEDS < len(rows) and first:
+        summaries["first_12"] = {w: summary(first, w) for w in WAYS}
     floors = [prior_floor(r) for r in rows if "error" not in r.get("tip_off", {"error": 1})
               and "tip_radius" in r.get("truth", {})]
     if floors:
