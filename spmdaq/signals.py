@@ -1,4 +1,5 @@
-"""Excitation design: periodic band-limited white noise and the desired deflection trajectory.
+"""Excitation design: periodic band-limited white noise and the desired deflection trajectory;
+and Welch's averaged spectra (`welch_psd`, `welch_csd`) of non-periodic records.
 
 Pure numerics, SI units (seconds, hertz, metres). The noise is built in the frequency domain
 (flat magnitude, random phase on the rfft bins 0 < f <= cutoff), so one record is exactly
@@ -18,6 +19,8 @@ __all__ = [
     "design_excitation",
     "in_band_bins",
     "rfft_frequencies",
+    "welch_csd",
+    "welch_psd",
 ]
 
 # Relative slack so that a cutoff landing exactly on a bin (4500 Hz with 0.5 s or 6 s records)
@@ -252,3 +255,57 @@ def design_excitation(
         copies=copies,
         seed=int(seed),
     )
+
+
+def _welch_spectra(x: np.ndarray, *, sample_rate: float, segment_length: int,
+                   overlap: int | None) -> tuple[np.ndarray, np.ndarray, float]:
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 1:
+        raise ValueError(f"expected a 1-D record, got shape {x.shape}")
+    nper = int(segment_length)
+    nover = nper // 2 if overlap is None else int(overlap)
+    if not 2 <= nper <= x.size:
+        raise ValueError(f"segment_length must be in 2..{x.size}, got {segment_length!r}")
+    if not 0 <= nover < nper:
+        raise ValueError(f"overlap must be in 0..{nper - 1}, got {overlap!r}")
+    fs = float(sample_rate)
+    if not (np.isfinite(fs) and fs > 0):
+        raise ValueError(f"sample_rate must be > 0, got {sample_rate!r}")
+    step = nper - nover
+    nseg = (x.size - nover) // step
+    segs = np.lib.stride_tricks.sliding_window_view(x, nper)[::step][:nseg]
+    window = 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(nper) / nper)  # periodic Hann
+    spec = np.fft.rfft((segs - segs.mean(axis=1, keepdims=True)) * window, axis=1)
+    return spec, np.fft.rfftfreq(nper, 1.0 / fs), 1.0 / (fs * float(np.sum(window**2)))
+
+
+def welch_csd(x: np.ndarray, y: np.ndarray, *, sample_rate: float, segment_length: int,
+              overlap: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(f in Hz, S_xy) the one-sided cross spectral density of records x and y (units of
+    x times y per Hz) by Welch's method: segments of `segment_length` samples, `overlap`
+    samples shared (default half), each mean-removed and periodic-Hann-windowed; S_xy is the
+    segments' mean of conj(X) Y, doubled at every bin but DC and Nyquist. The definition of
+    scipy.signal.csd's defaults (tests/test_signals.py checks it against it), without its
+    import (~0.5 s, scipy.stats with it) on the thermal calibration's path."""
+    xs, freq, scale = _welch_spectra(x, sample_rate=sample_rate,
+                                     segment_length=segment_length, overlap=overlap)
+    if np.shape(y) != np.shape(x):
+        raise ValueError(f"x and y differ in shape: {np.shape(x)} vs {np.shape(y)}")
+    ys, _, _ = _welch_spectra(y, sample_rate=sample_rate, segment_length=segment_length,
+                              overlap=overlap)
+    return freq, _one_sided(np.mean(np.conj(xs) * ys, axis=0) * scale, int(segment_length))
+
+
+def welch_psd(x: np.ndarray, *, sample_rate: float, segment_length: int,
+              overlap: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(f in Hz, S_xx) the one-sided power spectral density of record x (units of x squared
+    per Hz) by Welch's method, as `welch_csd` of x with itself (real)."""
+    xs, freq, scale = _welch_spectra(x, sample_rate=sample_rate,
+                                     segment_length=segment_length, overlap=overlap)
+    return freq, _one_sided(np.mean(xs.real**2 + xs.imag**2, axis=0) * scale,
+                            int(segment_length))
+
+
+def _one_sided(p: np.ndarray, nper: int) -> np.ndarray:
+    p[1:-1 if nper % 2 == 0 else None] *= 2.0
+    return p

@@ -1,4 +1,5 @@
-"""Tests for spmdaq.signals: periodic band-limited white noise and the MIIC excitation."""
+"""Tests for spmdaq.signals: periodic band-limited white noise, the MIIC excitation, and
+Welch's spectra."""
 
 import re
 
@@ -11,6 +12,8 @@ from spmdaq.signals import (
     design_excitation,
     in_band_bins,
     rfft_frequencies,
+    welch_csd,
+    welch_psd,
 )
 
 FS = 50e3
@@ -160,3 +163,42 @@ def test_plain_random_phases_come_closer_to_pull_off():
     plain = design_excitation(duration=0.5, seed=2, crest_factor=None, min_deflection=-1.0)
     assert shaped.z_d.min() > plain.z_d.min()
     assert shaped.z_d.min() >= 10e-9 - 3.0 * 2e-9 * 1.001
+
+
+@pytest.mark.parametrize(("n", "nper", "overlap"),
+                         [(100_000, 4096, None), (100_001, 4097, None), (5000, 256, 100),
+                          (3000, 3000, None), (77_777, 1000, 0)])
+def test_welch_spectra_are_scipys(n, nper, overlap):
+    """Against scipy.signal.welch and csd with the same defaults (Hann, mean removed, density
+    scaling, one-sided), even and odd segments, any overlap."""
+    from scipy import signal
+
+    rng = np.random.default_rng(n)
+    x = 3e-9 + 1e-10 * rng.standard_normal(n)
+    y = np.convolve(x, [1.0, 0.5, -0.2], "same") + 1e-11 * rng.standard_normal(n)
+    ref = dict(fs=FS, window="hann", nperseg=nper, detrend="constant",
+               noverlap=nper // 2 if overlap is None else overlap)
+    f, p = welch_psd(x, sample_rate=FS, segment_length=nper, overlap=overlap)
+    rf, rp = signal.welch(x, scaling="density", **ref)
+    np.testing.assert_array_equal(f, rf)
+    np.testing.assert_allclose(p, rp, rtol=1e-12)
+    f, c = welch_csd(x, y, sample_rate=FS, segment_length=nper, overlap=overlap)
+    _, rc = signal.csd(x, y, **ref)
+    np.testing.assert_allclose(c, rc, rtol=0, atol=1e-12 * np.abs(rc).max())
+
+
+def test_welch_psd_of_white_noise_is_its_variance_over_the_band():
+    """Parseval: white noise of variance s^2 has the one-sided density 2 s^2 / fs."""
+    x = 2.0 * np.random.default_rng(3).standard_normal(400_000)
+    _, p = welch_psd(x, sample_rate=FS, segment_length=1024)
+    assert np.mean(p[1:-1]) == pytest.approx(2 * 4.0 / FS, rel=0.01)
+
+
+def test_welch_bad_arguments_are_errors():
+    x = np.zeros(100)
+    for kw in (dict(segment_length=101), dict(segment_length=1), dict(segment_length=10,
+               overlap=10), dict(segment_length=10, sample_rate=0.0)):
+        with pytest.raises(ValueError):
+            welch_psd(x, **{"sample_rate": FS, **kw})
+    with pytest.raises(ValueError):
+        welch_csd(x, np.zeros(99), sample_rate=FS, segment_length=10)

@@ -485,6 +485,28 @@ def test_ai_filter_is_a_4th_order_butterworth_on_every_channel():
         assert ratio[-1] < 0.06  # really a low-pass
 
 
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 5, 8])
+def test_butterworth_state_space_is_scipys(order):
+    """The target's own Butterworth design (no scipy.signal at start-up) against
+    scipy.signal.butter + zpk2ss, and against the Butterworth magnitude itself:
+    |H(j w)|^2 = 1 / (1 + (w / wc)^(2 n)), so 1 at DC and 1/2 at the cutoff."""
+    from firmware_sim.plant.params import butterworth_lowpass_ss
+
+    rng = np.random.default_rng(order)
+    for wc in (2 * np.pi * 20e3, *(2 * np.pi * rng.uniform(2e3, 5e4, 5))):
+        a, b, c = butterworth_lowpass_ss(order, wc)
+        ra, rb, rc, rd = signal.zpk2ss(*signal.butter(order, wc, analog=True, output="zpk"))
+        np.testing.assert_allclose(a, ra, rtol=1e-13, atol=1e-13 * np.abs(ra).max())
+        np.testing.assert_array_equal(b, rb)
+        np.testing.assert_allclose(c, rc, rtol=1e-13)
+        assert not rd.any()
+        for w in (0.0, 0.3 * wc, wc, 3 * wc):
+            h = (c @ np.linalg.solve(1j * w * np.eye(order) - a, b))[0, 0]
+            assert abs(h) ** 2 == pytest.approx(1 / (1 + (w / wc) ** (2 * order)), rel=1e-9)
+    with pytest.raises(ValueError):
+        butterworth_lowpass_ss(0, 1.0)
+
 # ---------------------------------------------------------------- configuration
 
 NEW_KEYS = ["cantilever.dynamics", "cantilever.tip_shape", "cantilever.tip_half_angle_deg",

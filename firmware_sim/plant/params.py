@@ -620,6 +620,30 @@ def shape_constant(shape: str, tip_radius: float, half_angle_deg: float,
     raise ValueError(f"unknown tip shape {shape!r}: expected one of {tuple(SHAPES)}")
 
 
+def butterworth_lowpass_ss(order: int, cutoff_rad_s: float) -> tuple[np.ndarray, ...]:
+    """(A, B, C) of the analog Butterworth low-pass of `order` with its -3 dB point at
+    `cutoff_rad_s` (rad/s), DC gain 1, in controllable canonical form (the form of
+    scipy.signal.tf2ss): A's first row -a_1 .. -a_n of the denominator s^n + a_1 s^(n-1) +
+    ... + a_n, ones below the diagonal, B = e_1, C = (0, ..., 0, cutoff^n). The poles are
+    -cutoff exp(j pi m / (2 n)), m = -n+1, -n+3, .. n-1 (the left half of the circle).
+    Written out rather than taken from scipy.signal, whose import (~0.5 s, scipy.stats with
+    it) the target would otherwise pay at every start; tests/test_twin_physics.py checks it
+    against scipy.signal.butter and zpk2ss."""
+    n, wc = int(order), float(cutoff_rad_s)
+    if n < 1 or not (np.isfinite(wc) and wc > 0):
+        raise ValueError(f"need order >= 1 and a cutoff > 0 rad/s, got {order!r}, {cutoff_rad_s!r}")
+    poles = wc * -np.exp(1j * np.pi * np.arange(-n + 1, n, 2) / (2 * n))
+    den = np.poly(poles).real  # conjugate pairs (and -wc for odd n): a real polynomial
+    a = np.zeros((n, n))
+    a[0] = -den[1:]
+    a[np.arange(1, n), np.arange(n - 1)] = 1.0
+    b = np.zeros((n, 1))
+    b[0, 0] = 1.0
+    c = np.zeros((1, n))
+    c[0, -1] = wc**n
+    return a, b, c
+
+
 def anti_alias_filter(cutoff_hz: float, step: float) -> tuple[np.ndarray, ...]:
     """Butterworth low-pass of order FILTER_ORDER at `cutoff_hz` (analog prototype), exactly
     discretised for an input linear between steps of `step` s (first-order hold).
@@ -627,9 +651,7 @@ def anti_alias_filter(cutoff_hz: float, step: float) -> tuple[np.ndarray, ...]:
     Returns (Phi, G1, G2, C, x_ss): x <- Phi x + G1 u_start + G2 u_end, y = C x; x_ss the state
     at rest for a unit constant input (DC gain 1).
     """
-    from scipy.signal import butter, zpk2ss
-
-    a, b, c, _ = zpk2ss(*butter(FILTER_ORDER, 2 * np.pi * cutoff_hz, analog=True, output="zpk"))
+    a, b, c = butterworth_lowpass_ss(FILTER_ORDER, 2 * np.pi * cutoff_hz)
     n = a.shape[0]
     aug = np.zeros((n + 2, n + 2))
     aug[:n, :n] = a * step
@@ -749,8 +771,6 @@ def exact_tables(config: Config, dt: float, k_max: float, filtered: bool,
     Grid: instantaneous stiffness 0, then k_lever EXACT_K_MIN EXACT_K_RATIO^i up to k_max;
     step dt / EXACT_CONTACT_SUBSTEPS;
     the last entry k = 0 over the whole sample (out of contact)."""
-    from scipy.signal import butter, zpk2ss
-
     ks, mass, damp, gam, sig, (rigid, res, res_slope) = _lever_physics(config)
     nb = ks.size
     freqs = np.array([config["piezo.resonance_hz"], *config["piezo.higher_modes_hz"]])
@@ -761,8 +781,7 @@ def exact_tables(config: Config, dt: float, k_max: float, filtered: bool,
     nq = 2 * npz
     tip_side = config["piezo.actuates"] == "tip"
     if filtered:
-        fa, fb, _, _ = zpk2ss(*butter(FILTER_ORDER, 2 * np.pi * config["daq.ai_filter_hz"],
-                                      analog=True, output="zpk"))
+        fa, fb, _ = butterworth_lowpass_ss(FILTER_ORDER, 2 * np.pi * config["daq.ai_filter_hz"])
         nf = fa.shape[0]
     else:
         nf = 0

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from spmdaq.signals import welch_csd, welch_psd
+
 __all__ = [
     "ComplianceSpectrum",
     "contact_constant",
@@ -151,14 +153,10 @@ def estimate_complex_compliance(
         if not 4 <= nperseg <= p.size:
             raise ValueError(f"segment_length must be in [4, {p.size}], got {segment_length!r}")
     noverlap = nperseg // 2
-    common = dict(
-        fs=sample_rate, window="hann", nperseg=nperseg, noverlap=noverlap, detrend="constant"
-    )
-    import scipy.signal  # imported here: it costs ~1 s, and the periodic path needs none
-
-    freq, s_pp = scipy.signal.welch(p, **common)
-    _, s_qq = scipy.signal.welch(q, **common)
-    _, s_pq = scipy.signal.csd(p, q, **common)  # conj(P) * Q averaged
+    common = dict(sample_rate=sample_rate, segment_length=nperseg, overlap=noverlap)
+    freq, s_pp = welch_psd(p, **common)
+    _, s_qq = welch_psd(q, **common)
+    _, s_pq = welch_csd(p, q, **common)  # conj(P) * Q averaged
     mask = _band_mask(freq, band)
     with np.errstate(divide="ignore", invalid="ignore"):
         transfer = s_pq[mask] / s_pp[mask]

@@ -15,6 +15,8 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import ArrayLike
 
+from spmdaq.signals import welch_psd
+
 #: Boltzmann constant, J/K (exact, SI 2019).
 BOLTZMANN = 1.380649e-23
 
@@ -217,10 +219,7 @@ def thermal_spring_constant(deflection_m: ArrayLike, sample_rate: float, tempera
     if np.ptp(x) == 0:
         raise ValueError("deflection_m is constant: no thermal motion to fit")
     noverlap = nper // 2
-    import scipy.signal  # imported here: ~1 s, and only the thermal fit needs it
-
-    freq, psd = scipy.signal.welch(x, fs=fs, window="hann", nperseg=nper, noverlap=noverlap,
-                                   detrend="constant", scaling="density")
+    freq, psd = welch_psd(x, sample_rate=fs, segment_length=nper, overlap=noverlap)
     gain = None
     if ai_filter_hz and ai_filter_hz > 0:
         if int(ai_filter_order) < 1:
