@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,24 +30,29 @@ def check_result(out: dict) -> None:
     assert out["moduli"]["relaxed"] == pytest.approx(1 / j0, rel=0.03)
 
 
-# sample counters of the default run with MIIC held to 2 trials (max_iterations = 1, below; it
-# converges in 2 on the ideal plant, stops at its noise floor in 3 on the realistic one), on the
-# nominal unit (variation off) with the full calibration chain: the PDMS capture starts at
-# 4.61e6, the sapphire capture at 5.59e6 (it ends near 6.5e6)
-# Died while learning on PDMS: the redone PDMS approach is followed at once by the capture,
-# and the analysis does not yet follow the piezo's log creep after a re-approach (issue 21):
-# that case runs without creep and drift, as it checks the resume, not the twin.
-NO_CREEP = ("[piezo]\ncreep_per_decade = 0.0\n"
-            "[noise]\nz_drift_rate = 0.0\nz_drift_random_walk = 0.0\n")
+# sample counters (the target's, `timing/first_counter`) with MIIC held to 2 trials
+# (max_iterations = 1, below) on a nominal unit (variation off):
+# - the default bench with the full calibration chain: the PDMS capture starts at 4.61e6, the
+#   sapphire capture at 5.59e6 (it ends near 6.5e6). Dying there, in the sapphire capture,
+#   the resume has the whole chain's calibrations to carry over.
+# - the seed's idealisation (firmware_sim/configs/seed_ideal.toml: quasi-static lever, no
+#   creep, drift or adhesion, k and invols calibrated only; its plant ~10x faster): MIIC's
+#   trials at 2.57e6 and 3.47e6, the PDMS capture at 4.38e6. Dying in the second trial, the
+#   redone PDMS approach is followed at once by the capture; this case checks the resume,
+#   not the twin, so it runs on the cheap bench (the analysis does not yet follow the
+#   realistic piezo's log creep after such a re-approach, issue 21).
+IDEAL = (Path(__file__).resolve().parents[1] / "firmware_sim" / "configs"
+         / "seed_ideal.toml").read_text()
+BENCHES = {"default": "[variation]\nseed = -1\n", "seed_ideal": IDEAL}
 
 
-@pytest.mark.parametrize(("die_at", "redone", "extra"),
-                         [(5_900_000, "approach_sapphire_2", ""),
-                          (4_250_000, "approach_pdms_2", NO_CREEP)])
-def test_resume_after_the_target_died(tmp_path, die_at, redone, extra):
+@pytest.mark.parametrize(("die_at", "redone", "bench"),
+                         [(5_900_000, "approach_sapphire_2", "default"),
+                          (4_250_000, "approach_pdms_2", "seed_ideal")])
+def test_resume_after_the_target_died(tmp_path, die_at, redone, bench):
     cfg = tmp_path / "faults.toml"
     cfg.write_text(f"[faults]\ndie_at_sample = {die_at}\n[miic]\nmax_iterations = 1\n"
-                   "[variation]\nseed = -1\n" + extra)
+                   + BENCHES[bench])
     rec = tmp_path / "run.h5"
     first = measure("--config", str(cfg), "--out", str(rec))
     assert first.returncode == 1, first.stderr[-2000:]

@@ -36,6 +36,11 @@ __all__ = ["PronyFit", "coherence_weights", "default_tau_bounds", "fit_prony"]
 
 GRID_POINTS_PER_DECADE = 10
 SPLIT_DECADES = 0.25
+#: the refinement's termination (least_squares xtol, ftol, gtol): at 1e-8 the fitted J(t),
+#: moduli and tan delta sit within ~1e-4 relative of their 1e-12 values (1e-5 of them at
+#: 1e-10; measured on 64 map pixels), a hundred times below their standard uncertainty,
+#: with 40 % fewer evaluations (12.6 against 20.8 per refinement)
+REFINE_TOL = 1e-8
 
 
 @dataclass(frozen=True, eq=False)
@@ -249,9 +254,9 @@ def fit_prony(
             bounds=(lower, upper),
             args=(n,),
             x_scale="jac",
-            xtol=1e-12,
-            ftol=1e-12,
-            gtol=1e-12,
+            xtol=REFINE_TOL,
+            ftol=REFINE_TOL,
+            gtol=REFINE_TOL,
             max_nfev=int(max_nfev),
         )
         capped |= result.status == 0
