@@ -7,8 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.config import Config
-from firmware_sim.plant import Plant
-from firmware_sim.plant.model import concat_outputs
 
 
 @dataclass(frozen=True)
@@ -42,6 +40,12 @@ def simulate(config: Config, ao: np.ndarray, *, site: str = "pdms",
     ao = np.asarray(ao, dtype=np.float64)
     if ao.ndim != 1:
         raise ValueError("ao must be a one-dimensional array of volts")
+    # the compiled plant loads here, not with the package: a host that only reads a target
+    # configuration (`spmdaq measure` on emu://, whose target is its own process) does not
+    # import numba and the kernel for it
+    from firmware_sim.plant import Plant
+    from firmware_sim.plant.model import concat_outputs
+
     plant = Plant(config, site=site, seed=seed, stage_z=0.0)
     plant.state[:] = 0.0
     plant.state[7] = -plant.params.scalars[13]  # stage z so the surface meets the tip at 0 V
