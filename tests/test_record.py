@@ -440,3 +440,47 @@ def test_full_disk_raises_record_error_and_keeps_what_was_written(tmp_path, mode
     else:
         assert not out["marked"] and str(path) in out["fail_error"]
         assert r.error is None  # the error could not be written, the status still says so
+
+
+def _revision(path: Path) -> int:
+    with h5py.File(path, "r", locking=False) as f:
+        return int(f.attrs["revision"])
+
+
+def test_the_plan_runner_commits_a_step_with_its_checkpoint_and_keeps_it_when_the_plan_fails(
+        tmp_path):
+    """The runner commits the record writes between two messages to the hardware as one
+    transaction (one new revision of the file), and commits them too when the plan raises:
+    what a plan recorded before failing is in the file."""
+    from spmdaq.plans.msg import msg
+    from spmdaq.plans.runner import PlanRunner
+
+    def plan(fail: bool):
+        yield msg("record", "a", {"x": np.arange(3.0)})
+        yield msg("progress", "note", "between a step's data and its checkpoint")
+        yield msg("checkpoint", "step_a")
+        seen.append(_revision(path))  # nothing committed yet: still the batch
+        yield msg("sensitivity", 85.0)  # not a record message: the batch commits first
+        seen.append(_revision(path))
+        yield msg("record", "b", {"y": np.ones(2)})
+        if fail:
+            raise RuntimeError("the plan failed")
+        yield msg("checkpoint", "step_b")
+
+    for fail in (False, True):
+        path = tmp_path / f"run_{fail}.h5"
+        rec = make(path)
+        start, seen = _revision(path), []
+        runner = PlanRunner(None, rec)
+        if fail:
+            with pytest.raises(RuntimeError, match="the plan failed"):
+                runner.run(plan(fail))
+        else:
+            runner.run(plan(fail))
+        assert seen == [start, start + 1]
+        assert _revision(path) == start + 2
+        rec.close()
+        with open_record(path) as r:
+            assert r.steps == (["step_a"] if fail else ["step_a", "step_b"])
+            np.testing.assert_array_equal(r["a"]["x"], np.arange(3.0))
+            np.testing.assert_array_equal(r["b"]["y"], np.ones(2))  # kept though it failed

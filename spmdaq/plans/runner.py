@@ -4,6 +4,12 @@ The runner is the only place where a plan meets hardware: `run_plan(plan, device
 sends each `Msg` to the device, its stage or the record, and feeds the result back into the
 plan. Progress messages go to an optional `reporter(kind, payload)` (the CLI's rich tables,
 the console's view). An exception anywhere leaves the record marked incomplete.
+
+Record writes between two device (or stage) messages are one transaction of the record: a
+step's data and its checkpoint, with the progress reports among them, commit together, once,
+before the next message to the hardware (each commit copies, verifies and syncs the whole
+record: 0.02-0.1 s each on a default run's record). What a plan recorded is committed
+before the hardware goes on, at the plan's end, and when it raises: nothing recorded is lost.
 """
 
 from __future__ import annotations
@@ -14,8 +20,13 @@ from typing import Any
 import numpy as np
 
 from spmdaq.plans.msg import Msg, Plan
+from spmdaq.record import RecordError
 
 Reporter = Callable[[str, Any], None]
+
+#: messages that write the record (committed together), and those that leave such a batch open
+RECORD_COMMANDS = ("record", "checkpoint")
+PASSIVE_COMMANDS = ("progress",)
 
 
 class PlanRunner:
@@ -35,6 +46,7 @@ class PlanRunner:
         self.stage_timeout = stage_timeout
         self.should_stop = should_stop
         self.timing: list[dict[str, float]] = []
+        self._batch = None  # the open record transaction (RECORD_COMMANDS since the hardware)
 
     def run(self, plan: Plan) -> Any:
         reply: Any = None
@@ -45,14 +57,36 @@ class PlanRunner:
                 message = plan.send(reply)
                 reply = self.execute(message)
         except StopIteration as done:
+            self.commit()
             self._write_timing()
             return done.value
+        except BaseException as exc:
+            try:
+                self.commit()  # what the plan recorded before it failed stays recorded
+            except RecordError as rec:
+                exc.add_note(f"and the writes before it could not be committed: {rec}")
+            raise
 
     def execute(self, m: Msg) -> Any:
         handler = getattr(self, f"_do_{m.command}", None)
         if handler is None:
             raise ValueError(f"plan sent an unknown command {m.command!r}")
+        if m.command in RECORD_COMMANDS:
+            # a record with transactions (a RunRecord; a map record writes as it goes)
+            begin = getattr(self.record, "transaction", None)
+            if self._batch is None and begin is not None:
+                self._batch = begin()
+                self._batch.__enter__()
+        elif m.command not in PASSIVE_COMMANDS:
+            self.commit()
         return handler(*m.args, **m.kwargs)
+
+    def commit(self) -> None:
+        """Commit the record writes since the last message to the hardware (RecordError if
+        the record cannot take them: it then keeps its previous version)."""
+        batch, self._batch = self._batch, None
+        if batch is not None:
+            batch.__exit__(None, None, None)
 
     # ---------------------------------------------------------------- device
 
