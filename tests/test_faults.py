@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,10 +31,15 @@ def ramp_run(dev, n=200_000):
     return task
 
 
+IDEAL = (Path(__file__).resolve().parents[1] / "firmware_sim" / "configs"
+         / "seed_ideal.toml").read_text()
+
+
 def test_target_dying_mid_measurement_leaves_an_incomplete_record(tmp_path):
-    # dies in MIIC's probe on PDMS (it starts near sample 1.9e6, after the calibration and
-    # the PDMS approach): 1.4e6 fewer samples to step than dying in its second trial at 4e6
-    cfg = config(tmp_path, "[faults]\ndie_at_sample = 2600000\n")
+    # dies in MIIC's probe on PDMS (on the seed's idealisation, the bench this plumbing needs
+    # and ~10x cheaper to step: the probe runs from sample 1.67e6 to 2.57e6, after the
+    # calibration and the PDMS approach; tests/test_resume.py dies on the default bench)
+    cfg = config(tmp_path, "[faults]\ndie_at_sample = 2000000\n" + IDEAL)
     out = tmp_path / "run.h5"
     proc = subprocess.run([sys.executable, "-m", "spmdaq", "measure", "--config", cfg,
                            "--out", str(out), "--json", str(tmp_path / "out.json")],
