@@ -7,6 +7,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 
@@ -80,6 +81,11 @@ def emulated():
 
 #: A short `spmdaq measure` run (0.5 s copies, 1 s thermal) on the embedded emulator.
 SHORT = "[excitation]\nduration = 0.5\n[calibration]\nthermal_duration = 1.0\n"
+
+#: The seed's idealisation (firmware_sim/configs/seed_ideal.toml: quasi-static lever, no creep,
+#: drift or adhesion; its plant ~10x cheaper to step), for tests of plumbing, not of the twin.
+SEED_IDEAL_TOML = (Path(__file__).resolve().parents[1] / "firmware_sim" / "configs"
+                   / "seed_ideal.toml").read_text()
 
 
 @pytest.fixture(scope="session")

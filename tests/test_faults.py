@@ -6,10 +6,10 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SEED_IDEAL_TOML
 
 import spmdaq
 from spmdaq.driver.stage import StageFault
@@ -31,15 +31,11 @@ def ramp_run(dev, n=200_000):
     return task
 
 
-IDEAL = (Path(__file__).resolve().parents[1] / "firmware_sim" / "configs"
-         / "seed_ideal.toml").read_text()
-
-
 def test_target_dying_mid_measurement_leaves_an_incomplete_record(tmp_path):
     # dies in MIIC's probe on PDMS (on the seed's idealisation, the bench this plumbing needs
     # and ~10x cheaper to step: the probe runs from sample 1.67e6 to 2.57e6, after the
     # calibration and the PDMS approach; tests/test_resume.py dies on the default bench)
-    cfg = config(tmp_path, "[faults]\ndie_at_sample = 2000000\n" + IDEAL)
+    cfg = config(tmp_path, "[faults]\ndie_at_sample = 2000000\n" + SEED_IDEAL_TOML)
     out = tmp_path / "run.h5"
     proc = subprocess.run([sys.executable, "-m", "spmdaq", "measure", "--config", cfg,
                            "--out", str(out), "--json", str(tmp_path / "out.json")],

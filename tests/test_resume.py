@@ -6,10 +6,10 @@ import json
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SEED_IDEAL_TOML
 
 from spmdaq.record import open_record
 
@@ -41,9 +41,7 @@ def check_result(out: dict) -> None:
 #   redone PDMS approach is followed at once by the capture; this case checks the resume,
 #   not the twin, so it runs on the cheap bench (the analysis does not yet follow the
 #   realistic piezo's log creep after such a re-approach, issue 21).
-IDEAL = (Path(__file__).resolve().parents[1] / "firmware_sim" / "configs"
-         / "seed_ideal.toml").read_text()
-BENCHES = {"default": "[variation]\nseed = -1\n", "seed_ideal": IDEAL}
+BENCHES = {"default": "[variation]\nseed = -1\n", "seed_ideal": SEED_IDEAL_TOML}
 
 
 @pytest.mark.parametrize(("die_at", "redone", "bench"),
