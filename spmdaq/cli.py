@@ -189,6 +189,24 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def reuse_freed_memory() -> None:
+    """Ask glibc's allocator to keep freed large blocks for reuse rather than hand them back
+    to the kernel (mallopt: M_MMAP_THRESHOLD 32 MiB, its maximum; M_TRIM_THRESHOLD 1 GiB;
+    M_TOP_PAD 64 MiB). An analysis makes and drops arrays of 7-30 MB hundreds of times, and
+    every fresh mapping of them is zero-filled page by page: ~0.3 s of system time in
+    `spmdaq analyze` of a default record, ~0.1 s with the blocks reused. The process keeps
+    its peak memory until it ends. A no-op where the C library is not glibc."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    for param, value in ((-3, 32 << 20), (-1, 1 << 30), (-2, 64 << 20)):
+        mallopt(ctypes.c_int(param), ctypes.c_int(value))
+
+
 def busy(args: argparse.Namespace, what: str):
     """A spinner with the elapsed time on stderr while a verb works (a terminal only, not
     with -q): the progress of the verbs that have no count to show."""
@@ -288,6 +306,7 @@ def _cmd_map(args: argparse.Namespace) -> int:
 def _cmd_analyze(args: argparse.Namespace) -> int:
     import json
 
+    reuse_freed_memory()
     from spmdaq.formats.cli import vendor_flags_problem
     from spmdaq.formats.readers import is_vendor_file
     from spmdaq.maps.store import is_map_record

@@ -18,6 +18,7 @@ __all__ = [
     "band_limited_white_noise",
     "design_excitation",
     "in_band_bins",
+    "next_fast_len",
     "rfft_frequencies",
     "welch_csd",
     "welch_psd",
@@ -27,6 +28,26 @@ __all__ = [
 # is counted in band despite float rounding of k * fs / n.
 _BAND_EDGE_RTOL = 1e-12
 _CLIP_FRACTION = 0.9
+
+
+def next_fast_len(n: int) -> int:
+    """The smallest length >= n with no prime factor above 5 (a real FFT's fast lengths:
+    what ``scipy.fft.next_fast_len(n, real=True)`` returns, without scipy.fft's import)."""
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    best = 1 << (n - 1).bit_length()  # the next power of 2
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            # the smallest power of 2 taking p35 to >= n
+            q = -(-n // p35)
+            m = p35 << (q - 1).bit_length()
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best
 
 
 def rfft_frequencies(n_samples: int, sample_rate: float) -> np.ndarray:

@@ -183,3 +183,37 @@ def test_compiled_elements_are_the_recursion_to_the_bit(clamp):
         mdr(h, g, 1.0, q0[:-1], a, beta, c, j_eff)
     with pytest.raises(ValueError, match="one-dimensional"):
         mdr(h[None, :], g, 1.0, q0, a, beta, c, j_eff)
+
+
+def test_compiled_elements_are_cached_on_disk_and_a_damaged_cache_is_rebuilt(tmp_path):
+    from spmdaq.analysis import _mdr_jit as jit
+
+    rng = np.random.default_rng(12)
+    h = 20e-9 + np.cumsum(rng.standard_normal(300)) * 2e-9
+    g = np.sort(rng.uniform(0.0, 30e-9, 5))
+    a, beta = np.array([0.9, 0.5]), np.array([0.05, 0.4])
+    c, j_eff = np.array([1e-6, 2e-6]), 5e-6
+    q0 = np.clip(h[0] - g, 0, None) / 9e-6
+    ref = _elements_by_python(h, g, 1.0, q0, a, beta, c, j_eff, True)
+    unwritable = tmp_path / "ro"
+    unwritable.write_text("a file, not a directory")
+    path = tmp_path / "cache" / "mdr.o"
+    fn, engine = jit.compiled_kernel([unwritable / "mdr.o", path])  # compiles, stores
+    assert path.is_file() and not list(path.parent.glob("*.tmp"))
+    assert np.array_equal(jit.mdr(h, g, 1.0, q0, a, beta, c, j_eff, kernel=fn), ref)
+    stamp = path.stat().st_mtime_ns
+    fn2, engine2 = jit.compiled_kernel([path])  # loads the stored object, does not rewrite
+    assert path.stat().st_mtime_ns == stamp
+    assert np.array_equal(jit.mdr(h, g, 1.0, q0, a, beta, c, j_eff, kernel=fn2), ref)
+    data = path.read_bytes()
+    path.write_bytes(data[:32] + bytes([data[32] ^ 0xFF]) + data[33:-100])  # damaged
+    with pytest.raises(RuntimeError, match="damaged"):
+        jit._read(path)
+    fn3, engine3 = jit.compiled_kernel([path])  # recompiled and rewritten
+    assert path.read_bytes() == data
+    assert np.array_equal(jit.mdr(h, g, 1.0, q0, a, beta, c, j_eff, kernel=fn3), ref)
+    # the key changes with what the object code depends on
+    import llvmlite.binding as llvm
+
+    names = {p.name for p in jit.cache_paths(llvm, jit._target_machine(llvm))}
+    assert all(n.startswith("_mdr_jit-") and n.endswith(".o") for n in names)

@@ -279,3 +279,16 @@ if __name__ == "__main__" and "--write" in sys.argv:
     DATA.parent.mkdir(exist_ok=True)
     DATA.write_text(json.dumps(summary(_analyse()), indent=1) + "\n")
     print(DATA.read_text())
+
+
+@pytest.mark.parametrize("n, fs, f0, q", [(902516, 50e3, 10.6e3, 21.8), (902516, 50e3, 3e3, 300.0),
+                                         (300001, 50e3, 22e3, 60.0), (100000, 200e3, 7e3, 5.0)])
+def test_beam_transfer_on_the_rfft_grid_meets_its_stated_accuracy(n, fs, f0, q):
+    from spmdaq.analysis.cantilever import beam_transfer_on_rfft_grid
+
+    kw = dict(spring_constant=K, resonance_hz=f0, quality_factor=q)
+    a_ref, b_ref = beam_transfer(np.fft.rfftfreq(n, 1 / fs), **kw)  # exact on every bin
+    a, b = beam_transfer_on_rfft_grid(n, fs, **kw)
+    assert np.max(np.abs(a - a_ref) / np.abs(a_ref)) < 1e-8
+    assert np.max(np.abs(b - b_ref)[1:] / np.abs(b_ref)[1:]) < 1e-8
+    assert a[0] == a_ref[0] and a[-1] == a_ref[-1]  # the ends are exact

@@ -1,5 +1,6 @@
-"""The MDR elements' recursion (`spmdaq.analysis.receding`) as machine code, compiled once per
-process by LLVM through llvmlite (numba's own backend) from the IR below.
+"""The MDR elements' recursion (`spmdaq.analysis.receding`) as machine code, compiled by LLVM
+through llvmlite (numba's own backend) from the IR below, its object code cached on disk
+(`cache_paths`) so that later processes only load it (~1 ms against ~0.07 s to compile).
 
 Why not numba: its import, its target registries and the load of a cached kernel cost
 `spmdaq analyze` about 1 s before the ~0.1 s the loop takes; llvmlite alone loads in ~0.05 s
@@ -14,7 +15,10 @@ holds it against a plain Python loop).
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import os
 import threading
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -126,36 +130,112 @@ _lock = threading.Lock()
 _compiled: list = []  # [function, engine]: the engine owns the code and must stay alive
 
 
+def _target_machine(llvm):
+    llvm.initialize_native_target()
+    llvm.initialize_native_asmprinter()
+    target = llvm.Target.from_default_triple()
+    return target.create_target_machine(
+        cpu=llvm.get_host_cpu_name(), features=llvm.get_host_cpu_features().flatten(), opt=3)
+
+
+def _object_code(llvm, machine) -> bytes:
+    """The IR, optimised and compiled to this machine's object code."""
+    module = llvm.parse_assembly(_IR)
+    module.verify()
+    try:  # the new pass manager (llvmlite >= 0.44); the result is the same without
+        tuning = llvm.create_pipeline_tuning_options(speed_level=3)
+        # the element-wise updates vectorise; the reductions (mem, the force's sum)
+        # do not: without fast-math LLVM keeps their order
+        tuning.loop_vectorization = True
+        tuning.slp_vectorization = True
+        builder = llvm.create_pass_builder(machine, tuning)
+    except AttributeError:  # pragma: no cover - an llvmlite without it: ~15 % slower
+        builder = None
+    if builder is not None:
+        builder.getModulePassManager().run(module, builder)
+    return bytes(machine.emit_object(module))
+
+
+def cache_paths(llvm, machine) -> list[Path]:
+    """Where the compiled object is kept (first writable wins): the package's __pycache__,
+    as numba's cache, else the user's cache directory. The name holds a hash of the IR, the
+    llvmlite version, the target triple, the CPU and its features: another machine, CPU or
+    llvmlite compiles afresh."""
+    key = hashlib.sha256("\n".join([
+        _IR, repr(getattr(llvm, "llvm_version_info", "")), _llvmlite_version(), machine.triple,
+        llvm.get_host_cpu_name(), llvm.get_host_cpu_features().flatten()]).encode()
+    ).hexdigest()[:20]
+    name = f"_mdr_jit-{key}.o"
+    user = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "spmdaq"
+    return [Path(__file__).parent / "__pycache__" / name, user / name]
+
+
+def _llvmlite_version() -> str:
+    import llvmlite
+
+    return str(getattr(llvmlite, "__version__", ""))
+
+
+def _store(paths: list[Path], obj: bytes) -> None:
+    for path in paths:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+            tmp.write_bytes(hashlib.sha256(obj).digest() + obj)
+            os.replace(tmp, path)
+            return
+        except OSError:
+            continue
+
+
+def _read(path: Path) -> bytes:
+    """The object code stored at path, checked against its stored SHA-256 (a file damaged or
+    cut short is compiled afresh, never loaded)."""
+    data = path.read_bytes()
+    digest, obj = data[:32], data[32:]
+    if len(data) <= 32 or hashlib.sha256(obj).digest() != digest:
+        raise RuntimeError(f"{path}: damaged")
+    return obj
+
+
+def _load(llvm, machine, obj: bytes):
+    """(function, engine) from object code: the engine owns the code and must stay alive."""
+    engine = llvm.create_mcjit_compiler(llvm.parse_assembly(""), machine)
+    engine.add_object_file(llvm.ObjectFileRef.from_data(obj))
+    engine.finalize_object()
+    address = engine.get_function_address("mdr")
+    if not address:
+        raise RuntimeError("the object code has no mdr")
+    return _SIGNATURE(address), engine
+
+
+def compiled_kernel(paths: list[Path] | None = None):
+    """(function, engine) of the recursion: loaded from the first of `paths` (default
+    `cache_paths`) that holds valid object code, else compiled and stored at the first
+    writable one. The engine owns the code and must stay alive while the function is used."""
+    import llvmlite.binding as llvm
+
+    machine = _target_machine(llvm)
+    paths = cache_paths(llvm, machine) if paths is None else paths
+    for path in paths:
+        try:
+            return _load(llvm, machine, _read(path))
+        except (OSError, RuntimeError):
+            continue
+    obj = _object_code(llvm, machine)
+    loaded = _load(llvm, machine, obj)
+    _store(paths, obj)
+    return loaded
+
+
 def _kernel():
+    """The process's compiled recursion (`compiled_kernel`): LLVM's passes and code
+    generation cost ~0.07 s of every `spmdaq analyze`, loading the cached object ~1 ms."""
     if _compiled:
         return _compiled[0]
     with _lock:
         if not _compiled:
-            import llvmlite.binding as llvm
-
-            llvm.initialize_native_target()
-            llvm.initialize_native_asmprinter()
-            target = llvm.Target.from_default_triple()
-            machine = target.create_target_machine(
-                cpu=llvm.get_host_cpu_name(), features=llvm.get_host_cpu_features().flatten(),
-                opt=3)
-            module = llvm.parse_assembly(_IR)
-            module.verify()
-            try:  # the new pass manager (llvmlite >= 0.44); the result is the same without
-                tuning = llvm.create_pipeline_tuning_options(speed_level=3)
-                # the element-wise updates vectorise; the reductions (mem, the force's sum)
-                # do not: without fast-math LLVM keeps their order
-                tuning.loop_vectorization = True
-                tuning.slp_vectorization = True
-                builder = llvm.create_pass_builder(machine, tuning)
-            except AttributeError:  # pragma: no cover - an llvmlite without it: ~15 % slower
-                builder = None
-            if builder is not None:
-                builder.getModulePassManager().run(module, builder)
-            engine = llvm.create_mcjit_compiler(module, machine)
-            engine.finalize_object()
-            fn = _SIGNATURE(engine.get_function_address("mdr"))
-            _compiled.extend([fn, engine])
+            _compiled.extend(compiled_kernel())
     return _compiled[0]
 
 
@@ -171,19 +251,21 @@ def _vector(x, name: str) -> NDArray:
 
 
 def mdr(h: NDArray, g: NDArray, scale: float, q0: NDArray, a: NDArray, beta: NDArray,
-        c: NDArray, j_eff: float, *, clamp: bool = True) -> NDArray:
+        c: NDArray, j_eff: float, *, clamp: bool = True, kernel=None) -> NDArray:
     """The elements' recursion over the indentation history h (m, n_t samples): per step
     and element j, mem = sum_i c_i (beta_i q_j - a_i eta_ji), q_j' = (h - g_j - mem) / j_eff
     (cut at 0 when `clamp`: the element leaves the contact), eta_ji' = a_i eta_ji +
     beta_i (q_j' - q_j); returns scale * sum_j q_j per step. q0: the elements' initial line
     forces (N/m), eta starts at 0; g (m) the equivalent profile; a, beta, c (1/Pa) and j_eff
-    (1/Pa) the Prony terms' step coefficients (`receding` module docstring)."""
+    (1/Pa) the Prony terms' step coefficients (`receding` module docstring). kernel: another
+    compiled recursion than the process's (`compiled_kernel`; for tests)."""
     h, g, q = _vector(h, "h"), _vector(g, "g"), _vector(q0, "q0").copy()
     a, beta, c = _vector(a, "a"), _vector(beta, "beta"), _vector(c, "c")
     if q.size != g.size or beta.size != a.size or c.size != a.size:
         raise ValueError("q0 must match g, and beta and c must match a")
     eta = np.zeros(g.size * a.size)
     force = np.empty(h.size)
-    _kernel()(_ptr(h), h.size, _ptr(g), g.size, float(scale), _ptr(q), _ptr(eta), _ptr(a),
-              _ptr(beta), _ptr(c), a.size, float(j_eff), int(bool(clamp)), _ptr(force))
+    (kernel or _kernel())(_ptr(h), h.size, _ptr(g), g.size, float(scale), _ptr(q), _ptr(eta),
+                          _ptr(a), _ptr(beta), _ptr(c), a.size, float(j_eff),
+                          int(bool(clamp)), _ptr(force))
     return force

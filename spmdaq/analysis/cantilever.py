@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["BEAM_LAMBDA1", "CANTILEVER_MODELS", "PIEZO_SIDES", "ForceModel", "beam_transfer",
-           "dynamic_stiffness", "tip_sample_force"]
+           "beam_transfer_on_rfft_grid", "dynamic_stiffness", "tip_sample_force"]
 
 CANTILEVER_MODELS = ("beam", "oscillator", "quasi_static")
 #: First root of cos(x) cosh(x) = -1 (clamped-free Euler-Bernoulli beam).
@@ -84,16 +84,55 @@ def beam_transfer(freq_hz: ArrayLike, *, spring_constant: float, resonance_hz: f
     return a, b
 
 
+#: Bins per resonance half-width f0 / (2 Q) per node of `beam_transfer_on_rfft_grid`'s
+#: interpolation: cubic (4-point Lagrange) error ~0.6 (1/100)^4 ~ 6e-9 of |A|, |B|.
+INTERPOLATION_NODES_PER_HALF_WIDTH = 100
+
+
+def beam_transfer_on_rfft_grid(n: int, sample_rate: float, *, spring_constant: float,
+                               resonance_hz: float,
+                               quality_factor: float) -> tuple[NDArray, NDArray]:
+    """`beam_transfer` on the rfft bins of n samples at sample_rate (S/s), within 1e-8 of it
+    relative to |A| and |B| (tested): exact on every s-th bin, cubic (4-point Lagrange)
+    interpolation between them, s the bins per 1/100 of the narrowest feature, the
+    resonances' half-width f0 / (2 Q) (the beam's air damping is mass-proportional: every
+    mode has that width in Hz), so s ~ 18 on a default record (450k bins: ~4x less work).
+    Exact everywhere when s < 4; the first and last two intervals are exact."""
+    freq = np.fft.rfftfreq(int(n), 1.0 / float(sample_rate))
+    kw = dict(spring_constant=spring_constant, resonance_hz=resonance_hz,
+              quality_factor=quality_factor)
+    nb = freq.size
+    df = freq[1] - freq[0] if nb > 1 else 1.0
+    half_width_bins = float(resonance_hz) / (2.0 * float(quality_factor)) / df
+    step = int(half_width_bins / INTERPOLATION_NODES_PER_HALF_WIDTH)
+    intervals = (nb - 1) // step if step >= 4 else 0
+    if intervals < 5:
+        return beam_transfer(freq, **kw)
+    nodes_a, nodes_b = beam_transfer(freq[: (intervals + 1) * step: step], **kw)
+    a = np.empty(nb, dtype=complex)
+    b = np.empty(nb, dtype=complex)
+    t = np.arange(step) / step
+    w = (-t * (t - 1) * (t - 2) / 6, (t + 1) * (t - 1) * (t - 2) / 2,
+         -(t + 1) * t * (t - 2) / 2, (t + 1) * t * (t - 1) / 6)
+    mid = slice(step, (intervals - 1) * step)  # intervals 1 .. intervals - 2
+    for nodes, out in ((nodes_a, a), (nodes_b, b)):
+        block = out[mid].reshape(intervals - 2, step)
+        np.multiply(nodes[0:intervals - 2, None], w[0], out=block)
+        for k in (1, 2, 3):
+            block += nodes[k:intervals - 2 + k, None] * w[k]
+    ends = np.r_[0:step, (intervals - 1) * step:nb]
+    a[ends], b[ends] = beam_transfer(freq[ends], **kw)
+    return a, b
+
+
 @functools.lru_cache(maxsize=3)
 def _beam_transfer_on_grid(n: int, sample_rate: float, k: float, f0: float,
                            q: float) -> tuple[NDArray, NDArray]:
-    """`beam_transfer` on the rfft bins of n samples at sample_rate (S/s), read-only: a map's
-    pixels share their record length and calibration, and the uncertainty budget's resonance
-    and Q moves come back for every pixel (three entries: ~10 MB each on a default record)."""
-    import scipy.fft
-
-    a, b = beam_transfer(scipy.fft.rfftfreq(n, 1.0 / sample_rate), spring_constant=k,
-                         resonance_hz=f0, quality_factor=q)
+    """`beam_transfer_on_rfft_grid`, read-only: a map's pixels share their record length
+    and calibration, and the uncertainty budget's resonance and Q moves come back for every
+    pixel (three entries: ~10 MB each on a default record)."""
+    a, b = beam_transfer_on_rfft_grid(n, sample_rate, spring_constant=k, resonance_hz=f0,
+                                      quality_factor=q)
     a.setflags(write=False)
     b.setflags(write=False)
     return a, b
@@ -130,31 +169,27 @@ class ForceModel:
 
     def _spectrum(self) -> tuple:
         if self._spectra is None:
-            import scipy.fft
-
             d, n = self.d, self.d.size
             if self.model == "beam":
                 x = -d if self._x is None else np.asarray(self._x, dtype=float)
                 if x.shape != d.shape:
                     raise ValueError("deflection and tip position differ in length")
                 zb = x + d  # x = z_b - d
-                pair = scipy.fft.rfft(np.stack([d - d.mean(), zb - zb.mean()]), axis=1)
-                self._spectra = (scipy.fft.rfftfreq(n, 1.0 / self.fs), pair[0], pair[1])
+                pair = np.fft.rfft(np.stack([d - d.mean(), zb - zb.mean()]), axis=1)
+                self._spectra = (np.fft.rfftfreq(n, 1.0 / self.fs), pair[0], pair[1])
             else:
                 x = np.asarray(self._x, dtype=float)
                 if x.shape != d.shape:
                     raise ValueError("deflection and tip position differ in length")
-                xs = scipy.fft.rfft(x - x.mean())
+                xs = np.fft.rfft(x - x.mean())
                 if n % 2 == 0:
                     xs[-1] = 0.0  # the Nyquist bin has no well-defined derivative
-                self._spectra = (scipy.fft.rfftfreq(n, 1.0 / self.fs), xs)
+                self._spectra = (np.fft.rfftfreq(n, 1.0 / self.fs), xs)
         return self._spectra
 
     def __call__(self, *, spring_constant: float, resonance_hz: float = np.inf,
                  quality_factor: float = np.inf) -> NDArray:
         """P(t) (N) for k (N/m), f0 (Hz) and Q."""
-        import scipy.fft
-
         d, k = self.d, float(spring_constant)
         if self.model == "quasi_static":
             return k * d
@@ -170,11 +205,11 @@ class ForceModel:
             ps[0] = 0.0
             if d.size % 2 == 0:
                 ps[-1] = k * ds[-1]  # the Nyquist bin: no well-defined phase
-            return k * d.mean() + scipy.fft.irfft(ps, d.size)
+            return k * d.mean() + np.fft.irfft(ps, d.size)
         freq, xs = self._spectrum()
         w0 = 2 * np.pi * f0
         m = k / w0**2
         c = m * w0 / q
         omega = 2 * np.pi * freq
-        inertial = scipy.fft.irfft((-m * omega**2 + 1j * c * omega) * xs, d.size)
+        inertial = np.fft.irfft((-m * omega**2 + 1j * c * omega) * xs, d.size)
         return k * d - inertial

@@ -32,7 +32,6 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import minimize_scalar
 
 from spmdaq.contact.geometry import geometry_function, tip_shape
 
@@ -254,6 +253,7 @@ def fit_elastic(z: ArrayLike, force: ArrayLike, geom, *, cp_guess: float | None 
     a_, b_ = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
     cp = float(grid[i])
     if b_ > a_:
+        from scipy.optimize import minimize_scalar  # lazily (~0.2 s)
         res = minimize_scalar(
             lambda c: float(_profile_many(z, f, np.array([c]), geom, with_baseline)[0]),
             bounds=(a_, b_), method="bounded", options={"xatol": 1e-9 * span + 1e-15})

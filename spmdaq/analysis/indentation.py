@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spmdaq.signals import next_fast_len
+
 
 class AlignmentError(ValueError):
     """The two captures are not the same drive on the same load, aligned sample for sample."""
@@ -53,13 +55,11 @@ def check_alignment(ao_pdms: np.ndarray, ao_sapphire: np.ndarray, z_pdms: np.nda
     a = z_pdms - z_pdms.mean()
     b = z_sapphire - z_sapphire.mean()
     n = len(a)
-    import scipy.fft
-
     # zero-padded to an FFT-friendly length >= 2 n (a circular correlation of that length
     # holds every linear lag |lag| < n once)
-    m = scipy.fft.next_fast_len(2 * n, real=True)
-    ab = scipy.fft.rfft(np.stack([a, b]), m, axis=1)
-    xc = scipy.fft.irfft(ab[0] * np.conj(ab[1]), m)
+    m = next_fast_len(2 * n)
+    ab = np.fft.rfft(np.stack([a, b]), m, axis=1)
+    xc = np.fft.irfft(ab[0] * np.conj(ab[1]), m)
     lag = int(np.argmax(np.abs(xc)))
     lag = lag - m if lag > m // 2 else lag
     if lag != 0:

@@ -231,9 +231,7 @@ class PeriodicCompliance:
         self.n, self.rate, self.period, self.n_periods = h.size, float(sample_rate), period, \
             n_periods
         self.window = slice(skip * period, (skip + n_periods) * period)
-        import scipy.fft
-
-        freq = scipy.fft.rfftfreq(period, d=1.0 / sample_rate)
+        freq = np.fft.rfftfreq(period, d=1.0 / sample_rate)
         self.mask = _band_mask(freq, band)
         self.freq = freq[self.mask]
         self.band = (float(band[0]), float(band[1]))
@@ -242,11 +240,9 @@ class PeriodicCompliance:
 
     def _periods(self, x: NDArray) -> NDArray:
         """In-band FFTs (n_periods, bins) of the mean-removed periods of x."""
-        import scipy.fft
-
         xp = x[self.window].reshape(self.n_periods, self.period)
         # whole periods: the FFT length is the period itself (a padded length would leak)
-        spec = scipy.fft.rfft(xp - xp.mean(axis=1, keepdims=True), axis=1)
+        spec = np.fft.rfft(xp - xp.mean(axis=1, keepdims=True), axis=1)
         return spec[:, self.mask]
 
     def __call__(self, force: ArrayLike) -> ComplianceSpectrum:

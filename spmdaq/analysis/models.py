@@ -25,12 +25,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.optimize
 from numpy.typing import NDArray
 
 from spmdaq.analysis.prony import PronySeries
 from spmdaq.analysis.prony_fit import PronyFit, fit_prony
 from spmdaq.contact.materials import kww_realisation
+from spmdaq.optimize import least_squares
 
 __all__ = ["MAX_TERMS", "MODEL_KINDS", "ModelFit", "fit_kww", "fit_model", "fit_prony_model",
            "refit_model"]
@@ -280,9 +280,8 @@ def fit_kww(freq_hz: NDArray, J: NDArray, weights: NDArray) -> ModelFit:
                 best = (c, lt, beta)
     # variable projection: (Jg, Je) solved inside, (log tau, beta) by trust-region LSQ
     start = np.clip([best[1], best[2]], [lo_tau + 1e-9, 0.05 + 1e-9], [hi_tau - 1e-9, 1.0])
-    opt = scipy.optimize.least_squares(resid, start, bounds=([lo_tau, 0.05], [hi_tau, 1.0]),
-                                       diff_step=[1e-5, 2e-3], xtol=1e-10, ftol=1e-12,
-                                       max_nfev=200)
+    opt = least_squares(resid, start, bounds=([lo_tau, 0.05], [hi_tau, 1.0]),
+                        diff_step=[1e-5, 2e-3], xtol=1e-10, ftol=1e-12, max_nfev=200)
     lt, beta = opt.x if cost(opt.x) <= best[0] else (best[1], best[2])
     (jg, je), _ = linear(lt, beta)
     creep, cplx, limits = _kww_fns()

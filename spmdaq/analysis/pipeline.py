@@ -26,9 +26,6 @@ from spmdaq.analysis.point import (
 )
 from spmdaq.calibration.chain import calibrated_config
 
-#: FFT threads for the analysis of one record (two cores on the reference machine)
-FFT_WORKERS = 2
-
 __all__ = ["CREEP_POINTS", "CREEP_T_MAX", "CREEP_T_MIN", "PointInputs", "analyze",
            "analyze_result", "calibration_from_attrs", "inputs_from_record",
            "inputs_from_result", "log_bands", "record_analysis", "with_analysis", "drive_mark",
@@ -150,13 +147,10 @@ def inputs_from_record(reader, cfg: dict | None = None) -> PointInputs:
 
 def analyze(inp: PointInputs) -> PointResult:
     """analyze_point on the gathered inputs; a failed analysis is a ValueError (one line).
-    The batched FFTs of one record use two threads (`scipy.fft.set_workers`); the map's
-    Dask workers, one per core, leave them at scipy's default of one."""
-    import scipy.fft
-
-    with scipy.fft.set_workers(FFT_WORKERS):
-        res = analyze_point(inp.sample, inp.reference, layout=inp.layout,
-                            calibration=inp.calibration, settings=inp.settings)
+    The FFTs are numpy's (bit-equal to scipy.fft's single-threaded ones; scipy.fft's
+    import, ~0.2 s, cost more than its threads saved on a record's 2-row transforms)."""
+    res = analyze_point(inp.sample, inp.reference, layout=inp.layout,
+                        calibration=inp.calibration, settings=inp.settings)
     if not res.ok:
         raise ValueError(res.status.removeprefix("failed: "))
     return res

@@ -15,9 +15,10 @@ Method (nothing about any particular material is assumed):
    (strength-weighted mean of ``log tau``); then adjacent terms are merged greedily, always
    choosing the merge that raises the NNLS residual least, or the strongest term is split into two
    if there are too few. Amplitudes are re-solved by NNLS for the reduced set of times.
-3. Refinement. ``scipy.optimize.least_squares`` over ``(J0, Ji, log tau_i)`` with ``log tau``
-   bounded to ``tau_bounds`` and no sign constraint on ``J0``/``Ji``, using the same relative
-   (optionally weighted) residuals. The best of the refined starts is kept.
+3. Refinement. ``spmdaq.optimize.least_squares`` (scipy's trust-region reflective algorithm
+   in Jacobian-scaled variables) over ``(J0, Ji, log tau_i)`` with ``log tau`` bounded to
+   ``tau_bounds`` and no sign constraint on ``J0``/``Ji``, using the same relative (optionally
+   weighted) residuals. The best of the refined starts is kept.
 4. Uncertainties. Covariance ``s^2 (A^T A)^+`` from the residual Jacobian ``A`` at the optimum, with
    ``s^2 = |r|^2 / (2 m - p)``; ``tau_std = tau * std(log tau)``.
 """
@@ -27,8 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
+
+from spmdaq.optimize import least_squares, nnls
 
 from .prony import PronySeries
 
@@ -106,8 +108,7 @@ class _Problem:
 
     def nnls(self, tau: NDArray, sign: float) -> tuple[NDArray, float]:
         a, b = self.linear_system(tau, sign)
-        x, rnorm = scipy.optimize.nnls(a, b, maxiter=50 * a.shape[1])
-        return x, float(rnorm)
+        return nnls(a, b, maxiter=50 * a.shape[1])
 
     def model(self, theta: NDArray, n: int) -> NDArray:
         j0, ji, log_tau = theta[0], theta[1 : n + 1], theta[n + 1 :]
@@ -247,13 +248,12 @@ def fit_prony(
     for theta0 in starts:
         theta0 = theta0.copy()
         theta0[n + 1 :] = np.clip(theta0[n + 1 :], log_bounds[0] + 1e-9, log_bounds[1] - 1e-9)
-        result = scipy.optimize.least_squares(
+        result = least_squares(
             problem.residuals,
             theta0,
             jac=problem.jacobian,
             bounds=(lower, upper),
             args=(n,),
-            x_scale="jac",
             xtol=REFINE_TOL,
             ftol=REFINE_TOL,
             gtol=REFINE_TOL,

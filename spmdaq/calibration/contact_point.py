@@ -13,8 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
 from numpy.typing import ArrayLike
+
+from spmdaq.optimize import minimize_scalar_bounded, nelder_mead
 
 # --------------------------------------------------------------------------------------------
 # Contact point and deflection sensitivity
@@ -153,9 +154,9 @@ def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: 
         rss = _onset_rss_grid(z, d, grid, exponent, corrected, snap_step)
         i = int(np.argmin(rss))
         lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, PROFILE_GRID - 1)]
-        opt = scipy.optimize.minimize_scalar(
-            lambda q: _onset_rss(z, d, q, exponent, corrected, snap_step)[0], bounds=(lo, hi),
-            method="bounded", options={"xatol": 1e-6 * step})
+        opt = minimize_scalar_bounded(
+            lambda q: _onset_rss(z, d, q, exponent, corrected, snap_step)[0], (lo, hi),
+            xatol=1e-6 * step)
         zc = float(opt.x) if opt.fun <= rss[i] else float(grid[i])
         r, a = _onset_rss(z, d, zc, exponent, corrected, snap_step)
         return zc, float(exponent), a, r
@@ -171,10 +172,9 @@ def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: 
     def cost(p: np.ndarray) -> float:
         return _onset_rss(z, d, zc_lo + p[0] * span, p[1], corrected, snap_step)[0]
 
-    opt = scipy.optimize.minimize(
-        cost, [(best[1] - zc_lo) / span, best[2]], method="Nelder-Mead",
-        bounds=[(0.0, 1.0), POWER_EXPONENT_BOUNDS],
-        options={"xatol": 1e-7, "fatol": 1e-9 * best[0], "maxiter": 2000})
+    opt = nelder_mead(cost, [(best[1] - zc_lo) / span, best[2]],
+                      bounds=[(0.0, 1.0), POWER_EXPONENT_BOUNDS], xatol=1e-7,
+                      fatol=1e-9 * best[0], maxiter=2000)
     p = opt.x if opt.fun <= best[0] else np.array([(best[1] - zc_lo) / span, best[2]])
     zc, n = zc_lo + float(p[0]) * span, float(p[1])
     r, a = _onset_rss(z, d, zc, n, corrected, snap_step)

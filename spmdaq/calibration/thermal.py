@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
 from numpy.typing import ArrayLike
 
 from spmdaq.signals import welch_psd
@@ -161,6 +160,7 @@ def _fit_sho(freq: np.ndarray, psd: np.ndarray, f0: float, q: float, floor: floa
     lower = [-np.inf, np.log(freq[0]) - 1.0, np.log(0.3), 0.0]
     upper = [np.inf, np.log(freq[-1]) + 1.0, np.log(1e6), np.inf]
     x0 = np.clip(x0, np.array(lower) + 1e-9, np.array(upper) - 1e-9)
+    import scipy.optimize  # lazily: ~0.2 s that `spmdaq analyze` does not need
     fit = scipy.optimize.least_squares(lambda x: np.log(model(x)) - np.log(p), x0,
                                        bounds=(lower, upper), x_scale="jac", method="trf")
     x = fit.x

@@ -27,7 +27,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.optimize
 
 from spmdaq.contact.geometry import tip_shape
 
@@ -158,6 +157,7 @@ def _fit(curves: list[tuple[np.ndarray, np.ndarray]], *, shape: str, k: float,
 
     p0 = ([np.log(radius)] if fit_r else []) + (
         [np.log(np.tan(np.radians(half_angle)))] if fit_a else []) + [c / scale for c in zc0]
+    import scipy.optimize  # lazily: ~0.2 s that `spmdaq analyze` does not need
     sol = scipy.optimize.least_squares(resid, np.array(p0), x_scale="jac", method="lm",
                                        xtol=1e-12, ftol=1e-12, max_nfev=4000)
     r, a, zc = unpack(sol.x)

@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
 from spmdaq.analysis.prony import PronySeries
@@ -62,6 +61,7 @@ def _kww_nnls(beta_key: int) -> NDArray:
     b = np.exp(-(u**beta))
     a = np.vstack([a, 1e2 * np.ones(s.size)])  # sum of weights = 1: J(0) = Jg exactly
     b = np.append(b, 1e2)
+    import scipy.optimize  # lazily: only where the stored table lacks a beta
     w, _ = scipy.optimize.nnls(a, b, maxiter=10000)
     return w
 

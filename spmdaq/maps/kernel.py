@@ -194,13 +194,8 @@ def analyze_chunk(samples: Sequence[SiteData], reference: SiteData, *, layout: C
     n = len(samples)
     out: list[dict | None] = [None] * n
     failed: set[int] = set()
-    import scipy.fft
-
     try:
-        # one FFT thread: a map runs its chunks on as many workers as there are cores
-        with scipy.fft.set_workers(1):
-            _analyze_batch(samples, reference, layout, calibration, settings, t_grid, out,
-                           failed)
+        _analyze_batch(samples, reference, layout, calibration, settings, t_grid, out, failed)
     except Exception:  # anything the batch as a whole cannot do: pixel by pixel
         failed = set(range(n))
     for i in range(n):
