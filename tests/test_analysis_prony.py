@@ -4,7 +4,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-import scipy.optimize
 from scipy import integrate
 
 from spmdaq.analysis import (
@@ -305,7 +304,9 @@ def test_a_warm_start_continues_the_cold_fit_of_a_nearby_spectrum():
     first = fit_prony(FREQ, data, n_terms=4)
     cold = fit_prony(FREQ, data / b, n_terms=4)
     calls = {"warm": 0, "cold": 0}
-    real = scipy.optimize.least_squares
+    import spmdaq.analysis.prony_fit as prony_fit
+
+    real = prony_fit.least_squares
 
     def counted(kind):
         def run(*a, **k):
@@ -315,9 +316,9 @@ def test_a_warm_start_continues_the_cold_fit_of_a_nearby_spectrum():
         return run
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(scipy.optimize, "least_squares", counted("warm"))
+        mp.setattr(prony_fit, "least_squares", counted("warm"))
         warm = fit_prony(FREQ, data / b, n_terms=4, start=first.series)
-        mp.setattr(scipy.optimize, "least_squares", counted("cold"))
+        mp.setattr(prony_fit, "least_squares", counted("cold"))
         fit_prony(FREQ, data / b, n_terms=4)
     # the correction moved the optimum by much more than the agreement asked of the two
     assert np.max(np.abs(cold.series.tau_i / first.series.tau_i - 1)) > 1e-3

@@ -71,8 +71,9 @@ def run_analyze(record: Path, out: Path, pythonpath: Path | None) -> tuple[float
 
 
 #: What `spmdaq analyze RECORD` imports and loads before any analysis (the CLI, the
-#: analysis and record modules, scipy.optimize through them, the receding contact's kernel:
-#: llvmlite since 2026-12-25, numba's cached kernel before).
+#: analysis and record modules, the receding contact's kernel: llvmlite's object code, loaded
+#: from its cache). scipy is not among them since 2026-12-25 evening (spmdaq.optimize, numpy's
+#: FFTs); scipy.optimize's import was 0.2-0.4 s of it before.
 FLOOR = """
 import numpy as np
 import spmdaq.cli
