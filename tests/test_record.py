@@ -484,4 +484,3 @@ def test_the_plan_runner_commits_a_step_with_its_checkpoint_and_keeps_it_when_th
             assert r.steps == (["step_a"] if fail else ["step_a", "step_b"])
             np.testing.assert_array_equal(r["a"]["x"], np.arange(3.0))
             np.testing.assert_array_equal(r["b"]["y"], np.ones(2))  # kept though it failed
-
