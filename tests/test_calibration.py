@@ -274,8 +274,9 @@ def test_contact_point_recovers_synthetic_hertz_with_tilted_baseline():
 def test_batched_onset_profile_equals_the_per_point_least_squares(corrected, step):
     """The grid profile of the contact search (`_onset_rss_grid`, normal equations over all
     contact positions at once) against numpy's lstsq per position (`_onset_rss`), on a
-    snapping Hertz onset with noise: RSS to 1e-9 relative, the same grid minimum."""
-    from spmdaq.calibration.contact_point import _onset_lsq, _onset_rss_grid
+    snapping Hertz onset with noise: RSS to 1e-9 relative, the same grid minimum; and the
+    refinements' single-position form (`_onset_rss_at`) likewise."""
+    from spmdaq.calibration.contact_point import _onset_lsq, _onset_rss_at, _onset_rss_grid
 
     rng = np.random.default_rng(5)
     z = np.linspace(-60e-9, 40e-9, 3000)
@@ -293,6 +294,9 @@ def test_batched_onset_profile_equals_the_per_point_least_squares(corrected, ste
             stepped += sum(f[2] > 0 for f in fits)
             np.testing.assert_allclose(batch, single, rtol=1e-9, atol=0.0)
             assert int(np.argmin(batch)) == int(np.argmin(single))
+            base = z - d if corrected else z
+            at = np.array([_onset_rss_at(base, d, g, n, step) for g in grid])
+            np.testing.assert_allclose(at, single, rtol=1e-9, atol=0.0)
     assert (stepped > 0) == step  # the stepped fit is taken where it is asked for
 
 

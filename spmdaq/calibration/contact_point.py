@@ -100,6 +100,32 @@ def _onset_rss(z: np.ndarray, d: np.ndarray, zc: float, n: float,
 GRID_CHUNK = 64  # contact positions per batch of `_onset_rss_grid` (memory: chunk x points)
 
 
+def _onset_rss_at(base: np.ndarray, d: np.ndarray, zc: float, n: float,
+                  step: bool = False) -> float:
+    """`_onset_rss_grid`'s RSS at one contact z (m), base = z - d (corrected) or z: the same
+    normal equations and the same choice between the stepped and the plain fit, ~3x cheaper
+    than `_onset_rss`'s lstsq (the refinements' objective: ~900 evaluations per analysis)."""
+    x = base - zc
+    inside = x > 0
+    g = np.where(inside, np.abs(x) ** n, 0.0)
+    gg, gd = float(g @ g), float(g @ d)
+    a = gd / gg if gg > 0 else 0.0
+    r = d - a * g
+    rss = float(r @ r)
+    if step:
+        ss, gs, sd = float(np.count_nonzero(inside)), float(g.sum()), float(d[inside].sum())
+        det = gg * ss - gs * gs
+        half = 0.5 * (gg + ss)
+        lam1 = half + np.sqrt(max(half * half - det, 0.0))
+        lam2 = det / lam1 if lam1 > 0 else 0.0
+        if lam2 > (np.finfo(float).eps * max(x.size, 2)) ** 2 * lam1:
+            a2, c2 = (gd * ss - gs * sd) / det, (gs * gd - gg * sd) / det
+            if a2 > 0 and c2 > 0:
+                r2 = d - a2 * g + c2 * inside
+                rss = float(r2 @ r2)
+    return rss
+
+
 def _onset_rss_grid(z: np.ndarray, d: np.ndarray, zcs: np.ndarray, n: float,
                     corrected: bool, step: bool = False) -> np.ndarray:
     """`_onset_rss`'s RSS at every contact z of zcs (m) at once: the same model and the same
@@ -154,8 +180,9 @@ def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: 
         rss = _onset_rss_grid(z, d, grid, exponent, corrected, snap_step)
         i = int(np.argmin(rss))
         lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, PROFILE_GRID - 1)]
+        base = z - d if corrected else z
         opt = minimize_scalar_bounded(
-            lambda q: _onset_rss(z, d, q, exponent, corrected, snap_step)[0], (lo, hi),
+            lambda q: _onset_rss_at(base, d, q, exponent, snap_step), (lo, hi),
             xatol=1e-6 * step)
         zc = float(opt.x) if opt.fun <= rss[i] else float(grid[i])
         r, a = _onset_rss(z, d, zc, exponent, corrected, snap_step)
@@ -169,8 +196,10 @@ def _fit_onset(z: np.ndarray, d: np.ndarray, exponent: float | None, corrected: 
             best = (float(rss[i]), float(coarse[i]), n)
     span = zc_hi - zc_lo
 
+    base = z - d if corrected else z
+
     def cost(p: np.ndarray) -> float:
-        return _onset_rss(z, d, zc_lo + p[0] * span, p[1], corrected, snap_step)[0]
+        return _onset_rss_at(base, d, zc_lo + p[0] * span, p[1], snap_step)
 
     opt = nelder_mead(cost, [(best[1] - zc_lo) / span, best[2]],
                       bounds=[(0.0, 1.0), POWER_EXPONENT_BOUNDS], xatol=1e-7,
