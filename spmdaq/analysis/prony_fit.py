@@ -96,6 +96,18 @@ class _Problem:
         self.scale = float(np.median(np.abs(data)))
         self.data = data / self.scale
         self.row_factor = np.sqrt(weights) / np.abs(self.data)
+        self._terms_key: bytes | None = None
+        self._terms: tuple = ()
+
+    def _basis_terms(self, log_tau: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """(jw tau, 1 + jw tau, their ratio) at log_tau: the last point's are kept, since the
+        refinement asks for the Jacobian where it has just evaluated the residuals."""
+        key = log_tau.tobytes()
+        if key != self._terms_key:
+            jwt = 1j * self.omega[:, None] * np.exp(log_tau)[None, :]
+            onep = 1.0 + jwt
+            self._terms_key, self._terms = key, (jwt, onep, jwt / onep)
+        return self._terms
 
     def linear_system(self, tau: NDArray, sign: float) -> tuple[NDArray, NDArray]:
         """Columns for (J0, sign * J_k) so that non-negative unknowns follow the chosen sign."""
@@ -112,16 +124,15 @@ class _Problem:
 
     def model(self, theta: NDArray, n: int) -> NDArray:
         j0, ji, log_tau = theta[0], theta[1 : n + 1], theta[n + 1 :]
-        return j0 + _basis(self.omega, np.exp(log_tau)) @ ji
+        return j0 + self._basis_terms(log_tau)[2] @ ji
 
     def residuals(self, theta: NDArray, n: int) -> NDArray:
         return _stack((self.model(theta, n) - self.data) * self.row_factor)
 
     def jacobian(self, theta: NDArray, n: int) -> NDArray:
-        ji, tau = theta[1 : n + 1], np.exp(theta[n + 1 :])
-        jwt = 1j * self.omega[:, None] * tau[None, :]
-        d_ji = jwt / (1.0 + jwt)
-        d_log_tau = ji[None, :] * jwt / (1.0 + jwt) ** 2
+        ji = theta[1 : n + 1]
+        jwt, onep, d_ji = self._basis_terms(theta[n + 1 :])
+        d_log_tau = ji[None, :] * jwt / onep**2
         columns = np.column_stack([np.ones_like(self.omega, dtype=complex), d_ji, d_log_tau])
         return _stack(columns * self.row_factor[:, None])
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -12,7 +13,14 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = ["LeastSquaresResult", "least_squares", "nnls"]
 
 _EPS = float(np.finfo(float).eps)
-_norm = np.linalg.norm
+
+
+def _norm(v: NDArray, ord: float | None = None) -> float:
+    """np.linalg.norm of a real 1-D array (2-norm: sqrt(v . v); ord=inf: max |v|), to the
+    bit, without its dispatch (~16 calls per iteration)."""
+    if ord is None:
+        return math.sqrt(float(v.dot(v)))
+    return float(np.max(np.abs(v)))
 
 
 @dataclass
@@ -38,6 +46,8 @@ class LeastSquaresResult:
 # least squares: trust-region reflective
 
 def _strictly_feasible(x: NDArray, lb: NDArray, ub: NDArray, rstep: float) -> NDArray:
+    if rstep == 0 and not (np.any(x <= lb) or np.any(x >= ub)):
+        return x.copy()  # strictly inside already: what the general path returns
     x_new = x.copy()
     lower_dist, upper_dist = x - lb, ub - x
     with np.errstate(invalid="ignore"):
