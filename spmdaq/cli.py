@@ -304,9 +304,25 @@ def _cmd_map(args: argparse.Namespace) -> int:
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
-    import json
+    import gc
 
     reuse_freed_memory()
+    # A record's analysis is imports and ~1 s of numerics on arrays, with no reference
+    # cycles worth collecting: the cyclic collector's passes over the imports' objects cost
+    # ~0.1 s of it. Maps and vendor files (long runs, Dask) keep it.
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        return _analyze_one(args, collecting)
+    finally:
+        if collecting:
+            gc.enable()
+
+
+def _analyze_one(args: argparse.Namespace, collecting: bool) -> int:
+    import gc
+    import json
+
     from spmdaq.formats.cli import vendor_flags_problem
     from spmdaq.formats.readers import is_vendor_file
     from spmdaq.maps.store import is_map_record
@@ -314,6 +330,8 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     if is_vendor_file(args.record):
         from spmdaq.formats.cli import cmd_analyze_vendor
 
+        if collecting:
+            gc.enable()
         return cmd_analyze_vendor(args)
     if vendor_flags_problem(args):
         print(f"spmdaq analyze: {vendor_flags_problem(args)}", file=sys.stderr)
@@ -327,6 +345,8 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
                   f"{vendor_map_source(args.record)}: analyse that file again (with --out)",
                   file=sys.stderr)
             return 1
+        if collecting:
+            gc.enable()
         return cmd_analyze_map(args)
 
     from rich.console import Console
