@@ -372,19 +372,19 @@ def nnls(a: ArrayLike, b: ArrayLike, *, maxiter: int | None = None) -> tuple[NDA
     passive = np.zeros(n, dtype=bool)
     tol = 10.0 * _EPS * float(np.abs(a).sum(axis=0).max(initial=0.0)) * max(m, n)
 
-    def solve(p: NDArray) -> NDArray:
+    def solve(idx: NDArray) -> NDArray:
         z = np.zeros(n)
         try:
-            z[p] = np.linalg.solve(gram[np.ix_(p, p)], atb[p])
+            z[idx] = np.linalg.solve(gram[idx[:, None], idx], atb[idx])
         except np.linalg.LinAlgError:
-            z[p] = np.linalg.lstsq(a[:, p], b, rcond=None)[0]
+            z[idx] = np.linalg.lstsq(a[:, idx], b, rcond=None)[0]
         return z
 
     w = atb.copy()
     it = 0
-    while not np.all(passive):
+    while not passive.all():
         cand = np.where(passive, -np.inf, w)
-        j = int(np.argmax(cand))
+        j = int(cand.argmax())
         if cand[j] <= tol:
             break
         passive[j] = True
@@ -392,16 +392,17 @@ def nnls(a: ArrayLike, b: ArrayLike, *, maxiter: int | None = None) -> tuple[NDA
             it += 1
             if it > limit:
                 raise RuntimeError(f"nnls did not converge in {limit} iterations")
-            z = solve(passive)
-            if np.all(z[passive] > 0):
+            idx = np.flatnonzero(passive)
+            z = solve(idx)
+            if z[idx].min() > 0:
                 x = z
                 break
-            neg = passive & (z <= 0)
-            step = float(np.min(x[neg] / (x[neg] - z[neg])))
+            neg = idx[z[idx] <= 0]
+            step = float((x[neg] / (x[neg] - z[neg])).min())
             x = x + step * (z - x)
             passive &= x > tol
             x[~passive] = 0.0
-            if not np.any(passive):
+            if not passive.any():
                 break
         w = atb - gram @ x
     return x, float(_norm(a @ x - b))
