@@ -307,22 +307,6 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     import gc
 
     reuse_freed_memory()
-    # A record's analysis is imports and ~1 s of numerics on arrays, with no reference
-    # cycles worth collecting: the cyclic collector's passes over the imports' objects cost
-    # ~0.1 s of it. Maps and vendor files (long runs, Dask) keep it.
-    collecting = gc.isenabled()
-    gc.disable()
-    try:
-        return _analyze_one(args, collecting)
-    finally:
-        if collecting:
-            gc.enable()
-
-
-def _analyze_one(args: argparse.Namespace, collecting: bool) -> int:
-    import gc
-    import json
-
     from spmdaq.formats.cli import vendor_flags_problem
     from spmdaq.formats.readers import is_vendor_file
     from spmdaq.maps.store import is_map_record
@@ -330,8 +314,6 @@ def _analyze_one(args: argparse.Namespace, collecting: bool) -> int:
     if is_vendor_file(args.record):
         from spmdaq.formats.cli import cmd_analyze_vendor
 
-        if collecting:
-            gc.enable()
         return cmd_analyze_vendor(args)
     if vendor_flags_problem(args):
         print(f"spmdaq analyze: {vendor_flags_problem(args)}", file=sys.stderr)
@@ -345,9 +327,22 @@ def _analyze_one(args: argparse.Namespace, collecting: bool) -> int:
                   f"{vendor_map_source(args.record)}: analyse that file again (with --out)",
                   file=sys.stderr)
             return 1
+        return cmd_analyze_map(args)
+    # A record's analysis is imports and ~1 s of numerics on arrays, with no reference
+    # cycles worth collecting: the cyclic collector's passes over the imports' objects cost
+    # ~0.1 s of it. Maps and vendor files (long runs, Dask) keep it.
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        return _analyze_run_record(args)
+    finally:
         if collecting:
             gc.enable()
-        return cmd_analyze_map(args)
+
+
+def _analyze_run_record(args: argparse.Namespace) -> int:
+    """`spmdaq analyze RECORD` of a run record: the analysis, its tables and --json."""
+    import json
 
     from rich.console import Console
     from rich.table import Table

@@ -1,5 +1,6 @@
 """Excitation design: periodic band-limited white noise and the desired deflection trajectory;
-and Welch's averaged spectra (`welch_psd`, `welch_csd`) of non-periodic records.
+and Welch's averaged spectra (`welch_psd`, `welch_csd`, `welch_spectra`) of non-periodic
+records.
 
 Pure numerics, SI units (seconds, hertz, metres). The noise is built in the frequency domain
 (flat magnitude, random phase on the rfft bins 0 < f <= cutoff), so one record is exactly
@@ -22,6 +23,7 @@ __all__ = [
     "rfft_frequencies",
     "welch_csd",
     "welch_psd",
+    "welch_spectra",
 ]
 
 # Relative slack so that a cutoff landing exactly on a bin (4500 Hz with 0.5 s or 6 s records)
@@ -300,6 +302,22 @@ def _welch_spectra(x: np.ndarray, *, sample_rate: float, segment_length: int,
     return spec, np.fft.rfftfreq(nper, 1.0 / fs), 1.0 / (fs * float(np.sum(window**2)))
 
 
+def welch_spectra(x: np.ndarray, y: np.ndarray, *, sample_rate: float, segment_length: int,
+                  overlap: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(f in Hz, S_xx, S_yy, S_xy): `welch_psd` of x and of y and `welch_csd` of x and y,
+    each record's segments transformed once."""
+    xs, freq, scale = _welch_spectra(x, sample_rate=sample_rate,
+                                     segment_length=segment_length, overlap=overlap)
+    if np.shape(y) != np.shape(x):
+        raise ValueError(f"x and y differ in shape: {np.shape(x)} vs {np.shape(y)}")
+    ys, _, _ = _welch_spectra(y, sample_rate=sample_rate, segment_length=segment_length,
+                              overlap=overlap)
+    nper = int(segment_length)
+    return (freq, _power(xs, scale, nper), _power(ys, scale, nper),
+            _one_sided(np.mean(np.conj(xs) * ys, axis=0) * scale, nper))
+
+
 def welch_csd(x: np.ndarray, y: np.ndarray, *, sample_rate: float, segment_length: int,
               overlap: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(f in Hz, S_xy) the one-sided cross spectral density of records x and y (units of
@@ -308,13 +326,9 @@ def welch_csd(x: np.ndarray, y: np.ndarray, *, sample_rate: float, segment_lengt
     segments' mean of conj(X) Y, doubled at every bin but DC and Nyquist. The definition of
     scipy.signal.csd's defaults (tests/test_signals.py checks it against it), without its
     import (~0.5 s, scipy.stats with it) on the thermal calibration's path."""
-    xs, freq, scale = _welch_spectra(x, sample_rate=sample_rate,
+    freq, _, _, s_xy = welch_spectra(x, y, sample_rate=sample_rate,
                                      segment_length=segment_length, overlap=overlap)
-    if np.shape(y) != np.shape(x):
-        raise ValueError(f"x and y differ in shape: {np.shape(x)} vs {np.shape(y)}")
-    ys, _, _ = _welch_spectra(y, sample_rate=sample_rate, segment_length=segment_length,
-                              overlap=overlap)
-    return freq, _one_sided(np.mean(np.conj(xs) * ys, axis=0) * scale, int(segment_length))
+    return freq, s_xy
 
 
 def welch_psd(x: np.ndarray, *, sample_rate: float, segment_length: int,
@@ -323,8 +337,11 @@ def welch_psd(x: np.ndarray, *, sample_rate: float, segment_length: int,
     per Hz) by Welch's method, as `welch_csd` of x with itself (real)."""
     xs, freq, scale = _welch_spectra(x, sample_rate=sample_rate,
                                      segment_length=segment_length, overlap=overlap)
-    return freq, _one_sided(np.mean(xs.real**2 + xs.imag**2, axis=0) * scale,
-                            int(segment_length))
+    return freq, _power(xs, scale, int(segment_length))
+
+
+def _power(spec: np.ndarray, scale: float, nper: int) -> np.ndarray:
+    return _one_sided(np.mean(spec.real**2 + spec.imag**2, axis=0) * scale, nper)
 
 
 def _one_sided(p: np.ndarray, nper: int) -> np.ndarray:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from spmdaq.signals import welch_csd, welch_psd
+from spmdaq.signals import welch_spectra
 
 __all__ = [
     "ComplianceSpectrum",
@@ -154,9 +154,7 @@ def estimate_complex_compliance(
             raise ValueError(f"segment_length must be in [4, {p.size}], got {segment_length!r}")
     noverlap = nperseg // 2
     common = dict(sample_rate=sample_rate, segment_length=nperseg, overlap=noverlap)
-    freq, s_pp = welch_psd(p, **common)
-    _, s_qq = welch_psd(q, **common)
-    _, s_pq = welch_csd(p, q, **common)  # conj(P) * Q averaged
+    freq, s_pp, s_qq, s_pq = welch_spectra(p, q, **common)  # s_pq: conj(P) * Q averaged
     mask = _band_mask(freq, band)
     with np.errstate(divide="ignore", invalid="ignore"):
         transfer = s_pq[mask] / s_pp[mask]

@@ -49,14 +49,15 @@ def _strictly_feasible(x: NDArray, lb: NDArray, ub: NDArray, rstep: float) -> ND
     if rstep == 0 and not (np.any(x <= lb) or np.any(x >= ub)):
         return x.copy()  # strictly inside already: what the general path returns
     x_new = x.copy()
-    lower_dist, upper_dist = x - lb, ub - x
-    with np.errstate(invalid="ignore"):
-        lower = np.isfinite(lb) & (lower_dist <= np.minimum(
-            upper_dist, rstep * np.maximum(1, np.abs(lb)) if rstep else 0.0))
-        upper = np.isfinite(ub) & (upper_dist <= np.minimum(
-            lower_dist, rstep * np.maximum(1, np.abs(ub)) if rstep else 0.0))
-        if rstep == 0:
-            lower, upper = x <= lb, x >= ub
+    if rstep == 0:
+        lower, upper = x <= lb, x >= ub
+    else:
+        lower_dist, upper_dist = x - lb, ub - x
+        with np.errstate(invalid="ignore"):
+            lower = np.isfinite(lb) & (lower_dist <= np.minimum(
+                upper_dist, rstep * np.maximum(1, np.abs(lb))))
+            upper = np.isfinite(ub) & (upper_dist <= np.minimum(
+                lower_dist, rstep * np.maximum(1, np.abs(ub))))
     if rstep == 0:
         x_new[lower] = np.nextafter(lb[lower], ub[lower])
         x_new[upper] = np.nextafter(ub[upper], lb[upper])
